@@ -1,0 +1,15 @@
+//! Thin pyo3 binding of speedcore as `inertial_gateway.speedcore`: type and error conversion only.
+use pyo3::prelude::*;
+
+mod errors;
+mod estimators;
+mod wire;
+
+#[pymodule]
+fn speedcore(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    errors::register(m)?;
+    wire::register(m)?;
+    estimators::register(m)?;
+    Ok(())
+}

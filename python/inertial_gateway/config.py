@@ -1,0 +1,314 @@
+"""The one configuration loader: gateway.toml (daemon) and vehicle.toml (drives), validated against one schema.
+
+Every key has a type, a default and a check. An unknown key, a wrong type or a bad value raises `ConfigError`
+naming the file and the key, e.g. ``gateway.toml: [filter] kind: must be one of 'kf', 'rls', got 'ekf'``.
+A drive's ``vehicle.toml`` uses the ``[vehicle]`` and ``[wheels.*]`` sections of the same schema.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+AXLE_AXES = ("+x", "-x", "+y", "-y", "+z", "-z")
+WHEEL_NAMES = ("left", "right")
+
+
+class ConfigError(ValueError):
+    """A configuration file or value is invalid; the message names the file and the key."""
+
+
+Check = Callable[[Any], str | None]
+
+
+def _positive(v: Any) -> str | None:
+    return None if v > 0 and math.isfinite(v) else f"must be a positive finite number, got {v!r}"
+
+
+def _non_negative(v: Any) -> str | None:
+    return None if v >= 0 and math.isfinite(v) else f"must be a non-negative finite number, got {v!r}"
+
+
+def _one_of(*choices: str) -> Check:
+    def check(v: Any) -> str | None:
+        return None if v in choices else f"must be one of {', '.join(repr(c) for c in choices)}, got {v!r}"
+
+    return check
+
+
+def _in_range(lo: float, hi: float) -> Check:
+    def check(v: Any) -> str | None:
+        return None if lo <= v <= hi else f"must be in [{lo}, {hi}], got {v!r}"
+
+    return check
+
+
+def _port(v: Any) -> str | None:
+    return None if isinstance(v, str) else f"must be a device path string, got {v!r}"
+
+
+@dataclass(frozen=True)
+class WheelConfig:
+    """One rim sensor: rolling radius, mounting axis and the node id its radio packets carry."""
+
+    radius_m: float = 0.1651
+    axle_axis: str = "+z"
+    node: int = 0
+    radius_scale: float = 1.0  # calibration factor applied to radius_m (from `process` calibration)
+
+    @property
+    def effective_radius_m(self) -> float:
+        return self.radius_m * self.radius_scale
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    name: str = "car"
+    track_width_m: float = 0.555
+    left: WheelConfig = field(default_factory=lambda: WheelConfig(axle_axis="+z", node=0))
+    right: WheelConfig = field(default_factory=lambda: WheelConfig(axle_axis="-z", node=1))
+
+    def wheel(self, name: str) -> WheelConfig:
+        return self.left if name == "left" else self.right
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """Per-wheel estimation (paper section III)."""
+
+    kind: str = "kf"  # "kf" (eqs. 4-12) or "rls" (eqs. 13-14)
+    gyro: str = "lsm6ds33"  # noise preset: "lsm6ds33" or "l3gd20h"
+    noise_density_dps_rthz: float | None = None  # overrides of the preset
+    bias_instability_dps: float | None = None
+    rate_random_walk_dps_per_s_rthz: float | None = None
+    q_omega: float | None = None  # process noise of omega per step, (rad/s)^2; None = library default
+    rls_forgetting: float = 0.999
+    output_rate_hz: float = 100.0
+    standstill_window_s: float = 1.0
+    standstill_threshold_rad_s: float = 0.05
+    bias_init_min_s: float = 2.0
+
+
+@dataclass(frozen=True)
+class SerialPortConfig:
+    port: str = ""  # empty: not used
+    baud: int = 1_000_000
+    format: str = "frames"  # "frames" (wheel receiver), "nmea" or "vectornav"
+    timeout_s: float = 0.01
+    reconnect_max_s: float = 5.0
+
+
+@dataclass(frozen=True)
+class ZenohConfig:
+    prefix: str = ""  # empty: "vehicle/<vehicle.name>"
+    mode: str = "peer"
+    listen: tuple[str, ...] = ("tcp/0.0.0.0:7447",)
+    connect: tuple[str, ...] = ()
+    multicast_scouting: bool = True
+    config_file: str = ""  # a Zenoh JSON5 config file; the keys above override it when set
+
+    def key_prefix(self, vehicle_name: str) -> str:
+        return self.prefix or f"vehicle/{vehicle_name}"
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """GTSAM fusion (paper section IV)."""
+
+    mode: str = "online"  # "online" (fixed-lag smoother) or "paper" (batch Gauss-Newton)
+    odom_noise_frac: float = 0.10
+    odom_noise_floor_m: float = 0.02
+    odom_noise_floor_rad: float = 0.002
+    gps_sigma_m: float = 5.0
+    gps_uere_m: float = 0.0  # >0: sigma = hdop * gps_uere_m when the receiver reports HDOP
+    max_hdop: float = 10.0
+    heading_sigma_deg: float = 10.0
+    use_heading: bool = True
+    robust: str = "huber"  # "huber", "cauchy" or "none"
+    gate_sigma: float = 5.0
+    lag_s: float = 30.0
+    calibrate: bool = False
+
+
+@dataclass(frozen=True)
+class RecordConfig:
+    enabled: bool = True
+    dir: str = "recordings"
+    chunk_s: float = 1.0
+
+
+@dataclass(frozen=True)
+class GatewayConfig:
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    filter: FilterConfig = field(default_factory=FilterConfig)
+    wheels_serial: SerialPortConfig = field(default_factory=SerialPortConfig)
+    gps_serial: SerialPortConfig = field(default_factory=lambda: SerialPortConfig(baud=115200, format="nmea"))
+    zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    record: RecordConfig = field(default_factory=RecordConfig)
+    log_level: str = "info"
+    source: str = "<defaults>"
+
+
+# Per-key checks; keys not listed only get a type check against the dataclass default.
+_CHECKS: dict[str, dict[str, Check]] = {
+    "vehicle": {"track_width_m": _positive},
+    "wheel": {"radius_m": _positive, "axle_axis": _one_of(*AXLE_AXES), "node": _in_range(0, 15), "radius_scale": _positive},
+    "filter": {
+        "kind": _one_of("kf", "rls"),
+        "gyro": _one_of("lsm6ds33", "l3gd20h"),
+        "noise_density_dps_rthz": _positive,
+        "bias_instability_dps": _non_negative,
+        "rate_random_walk_dps_per_s_rthz": _non_negative,
+        "q_omega": _positive,
+        "rls_forgetting": lambda v: None if 0 < v <= 1 else f"must be in (0, 1], got {v!r}",
+        "output_rate_hz": _in_range(1, 2000),
+        "standstill_window_s": _positive,
+        "standstill_threshold_rad_s": _positive,
+        "bias_init_min_s": _non_negative,
+    },
+    "serial": {
+        "port": _port,
+        "baud": _in_range(1200, 12_000_000),
+        "format": _one_of("frames", "nmea", "vectornav"),
+        "timeout_s": _positive,
+        "reconnect_max_s": _positive,
+    },
+    "zenoh": {"mode": _one_of("peer", "client", "router")},
+    "fusion": {
+        "mode": _one_of("online", "paper"),
+        "odom_noise_frac": _positive,
+        "odom_noise_floor_m": _positive,
+        "odom_noise_floor_rad": _positive,
+        "gps_sigma_m": _positive,
+        "gps_uere_m": _non_negative,
+        "max_hdop": _positive,
+        "heading_sigma_deg": _positive,
+        "robust": _one_of("huber", "cauchy", "none"),
+        "gate_sigma": _positive,
+        "lag_s": _positive,
+    },
+    "record": {"chunk_s": _positive},
+    "logging": {"level": _one_of("debug", "info", "warning", "error")},
+}
+
+
+def _type_ok(value: Any, default: Any, annotation: str) -> bool:
+    if isinstance(default, bool) or annotation == "bool":
+        return isinstance(value, bool)
+    if "float" in annotation:
+        return isinstance(value, int | float) and not isinstance(value, bool)
+    if annotation == "int":
+        return isinstance(value, int) and not isinstance(value, bool)
+    if annotation == "str":
+        return isinstance(value, str)
+    if annotation.startswith("tuple"):
+        return isinstance(value, list) and all(isinstance(v, str) for v in value)
+    return True
+
+
+def _build(cls: type, table: Any, where: str, checks: Mapping[str, Check], source: str, base: Any = None) -> Any:
+    if not isinstance(table, dict):
+        raise ConfigError(f"{source}: {where}: must be a table, got {table!r}")
+    base = base if base is not None else cls()
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    values: dict[str, Any] = {}
+    for key, value in table.items():
+        f = fields.get(key)
+        if f is None or dataclasses.is_dataclass(getattr(base, key, None)):
+            known = ", ".join(k for k in fields if not dataclasses.is_dataclass(getattr(base, k)))
+            raise ConfigError(f"{source}: {where} {key}: unknown key (known: {known})")
+        default = getattr(base, key)
+        if not _type_ok(value, default, str(f.type)):
+            raise ConfigError(f"{source}: {where} {key}: expected {f.type}, got {value!r}")
+        check = checks.get(key)
+        if check is not None and value is not None:
+            problem = check(value)
+            if problem:
+                raise ConfigError(f"{source}: {where} {key}: {problem}")
+        values[key] = tuple(value) if isinstance(value, list) else (float(value) if "float" in str(f.type) else value)
+    return dataclasses.replace(base, **values)
+
+
+def _vehicle(doc: dict[str, Any], source: str) -> VehicleConfig:
+    vehicle_table = dict(doc.get("vehicle", {}))
+    base = VehicleConfig()
+    vehicle = _build(VehicleConfig, vehicle_table, "[vehicle]", _CHECKS["vehicle"], source, base)
+    wheels = doc.get("wheels", {})
+    if not isinstance(wheels, dict):
+        raise ConfigError(f"{source}: [wheels]: must be a table of wheels")
+    for name in wheels:
+        if name not in WHEEL_NAMES:
+            raise ConfigError(f"{source}: [wheels.{name}]: unknown wheel name (known: left, right)")
+    left = _build(WheelConfig, wheels.get("left", {}), "[wheels.left]", _CHECKS["wheel"], source, vehicle.left)
+    right = _build(WheelConfig, wheels.get("right", {}), "[wheels.right]", _CHECKS["wheel"], source, vehicle.right)
+    if left.node == right.node:
+        raise ConfigError(f"{source}: [wheels.right] node: both wheels use node id {left.node}")
+    return dataclasses.replace(vehicle, left=left, right=right)
+
+
+def _read(path: str | Path) -> dict[str, Any]:
+    path = Path(path)
+    try:
+        with path.open("rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: file not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+
+
+def load_vehicle(path: str | Path) -> VehicleConfig:
+    """Read a drive's vehicle.toml (sections [vehicle], [wheels.left], [wheels.right])."""
+    doc = _read(path)
+    unknown = set(doc) - {"vehicle", "wheels"}
+    if unknown:
+        raise ConfigError(f"{path}: [{sorted(unknown)[0]}]: unknown section in a vehicle file (known: vehicle, wheels)")
+    return _vehicle(doc, str(path))
+
+
+def parse_gateway(doc: dict[str, Any], source: str = "<dict>") -> GatewayConfig:
+    """Validate an already-parsed gateway document (the tables of gateway.toml)."""
+    known = {"vehicle", "wheels", "filter", "serial", "zenoh", "fusion", "record", "logging"}
+    for section in doc:
+        if section not in known:
+            raise ConfigError(f"{source}: [{section}]: unknown section (known: {', '.join(sorted(known))})")
+    cfg = GatewayConfig(source=source)
+    serial = doc.get("serial", {})
+    if not isinstance(serial, dict):
+        raise ConfigError(f"{source}: [serial]: must be a table")
+    for name in serial:
+        if name not in ("wheels", "gps"):
+            raise ConfigError(f"{source}: [serial.{name}]: unknown serial port (known: wheels, gps)")
+    logging_table = doc.get("logging", {})
+    if not isinstance(logging_table, dict) or set(logging_table) - {"level"}:
+        raise ConfigError(f"{source}: [logging]: only the key 'level' is known")
+    level = logging_table.get("level", cfg.log_level)
+    problem = _CHECKS["logging"]["level"](level)
+    if problem:
+        raise ConfigError(f"{source}: [logging] level: {problem}")
+    return dataclasses.replace(
+        cfg,
+        vehicle=_vehicle(doc, source),
+        filter=_build(FilterConfig, doc.get("filter", {}), "[filter]", _CHECKS["filter"], source),
+        wheels_serial=_build(
+            SerialPortConfig, serial.get("wheels", {}), "[serial.wheels]", _CHECKS["serial"], source, cfg.wheels_serial
+        ),
+        gps_serial=_build(
+            SerialPortConfig, serial.get("gps", {}), "[serial.gps]", _CHECKS["serial"], source, cfg.gps_serial
+        ),
+        zenoh=_build(ZenohConfig, doc.get("zenoh", {}), "[zenoh]", _CHECKS["zenoh"], source),
+        fusion=_build(FusionConfig, doc.get("fusion", {}), "[fusion]", _CHECKS["fusion"], source),
+        record=_build(RecordConfig, doc.get("record", {}), "[record]", _CHECKS["record"], source),
+        log_level=level,
+    )
+
+
+def load_gateway(path: str | Path) -> GatewayConfig:
+    """Read and validate gateway.toml; raises ConfigError naming the file and key on any problem."""
+    return parse_gateway(_read(path), str(path))
