@@ -1,0 +1,57 @@
+"""The one config loader: the shipped example is valid, and every kind of bad value is named with file and key."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from inertial_gateway import config
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_example_config_is_valid_and_complete() -> None:
+    cfg = config.load_gateway(ROOT / "config" / "gateway.example.toml")
+    assert cfg.vehicle.left.axle_axis == "+z" and cfg.vehicle.right.axle_axis == "-z"
+    assert cfg.zenoh.listen == ("tcp/0.0.0.0:7447",)
+    assert cfg.filter.kind == "kf" and cfg.fusion.mode == "online"
+
+
+def test_real_drive_vehicle_file_loads(real_drive: Path) -> None:
+    v = config.load_vehicle(real_drive / "vehicle.toml")
+    assert v.track_width_m == pytest.approx(1.45)
+    assert v.left.radius_m == pytest.approx(0.30) and v.right.axle_axis == "-z"
+
+
+@pytest.mark.parametrize(
+    ("text", "needle"),
+    [
+        ("[filter]\nkind = 'ekf'\n", "[filter] kind: must be one of"),
+        ("[filter]\nbogus = 1\n", "[filter] bogus: unknown key"),
+        ("[wheels.left]\nradius_m = 'big'\n", "[wheels.left] radius_m: expected float"),
+        ("[wheels.left]\nradius_m = -0.3\n", "[wheels.left] radius_m: must be a positive"),
+        ("[wheels.middle]\nradius_m = 0.3\n", "[wheels.middle]: unknown wheel name"),
+        ("[wheels.left]\naxle_axis = 'z'\n", "[wheels.left] axle_axis: must be one of"),
+        ("[serial.wheels]\nbaud = 'fast'\n", "[serial.wheels] baud: expected int"),
+        ("[serial.can]\nport = 'x'\n", "[serial.can]: unknown serial port"),
+        ("[zenoh]\nlisten = 'tcp/0.0.0.0:7447'\n", "[zenoh] listen: expected"),
+        ("[fusion]\nrobust = 'tukey'\n", "[fusion] robust: must be one of"),
+        ("[filter]\nrls_forgetting = 1.5\n", "[filter] rls_forgetting: must be in (0, 1]"),
+        ("[telemetry]\nx = 1\n", "[telemetry]: unknown section"),
+        ("[wheels.right]\nnode = 0\n", "[wheels.right] node: both wheels"),
+        ("[filter\nkind = 'kf'\n", "not valid TOML"),
+    ],
+)
+def test_bad_values_name_file_and_key(tmp_path: Path, text: str, needle: str) -> None:
+    path = tmp_path / "gateway.toml"
+    path.write_text(text)
+    with pytest.raises(config.ConfigError) as exc:
+        config.load_gateway(path)
+    assert str(path) in str(exc.value)
+    assert needle in str(exc.value)
+
+
+def test_missing_file() -> None:
+    with pytest.raises(config.ConfigError, match="file not found"):
+        config.load_gateway("/nonexistent/gateway.toml")
