@@ -4,12 +4,12 @@ Everything here is implemented in `crates/speedcore` (pure Rust) and bound by `c
 Units are SI: rad/s, m/s^2, m, s. Batch calls take and return numpy float64 arrays and release the GIL.
 """
 
-from typing import Any
+from typing import Any, TypeAlias
 
 import numpy as np
 import numpy.typing as npt
 
-F64 = npt.NDArray[np.float64]
+F64: TypeAlias = npt.NDArray[np.float64]
 
 __version__: str
 PROTOCOL_VERSION: int
@@ -29,41 +29,65 @@ class FrameDecoder:
     """Streaming decoder of the receiver's serial stream (docs/protocol.md).
 
     Feed it arbitrary chunks; it never raises on input bytes, resynchronises at the next frame delimiter after
-    garbage, and counts everything it rejects.
+    garbage, and counts everything it rejects. The output depends only on the bytes, not on how they were chunked.
+
+    ``max_samples_per_feed`` is the capacity (in samples) of the reused column buffers kept between calls; a
+    larger chunk still decodes completely (the buffers grow for that call, then shrink back).
     """
 
     def __init__(self, max_samples_per_feed: int = 1 << 20) -> None: ...
     def feed(self, data: bytes | bytearray | memoryview) -> dict[str, npt.NDArray[Any]]:
-        """Decode a chunk. Returns numpy columns of the samples completed by this chunk:
+        """Decode a chunk (the GIL is released for chunks of 16 KiB or more). Returns numpy columns of the
+        samples completed by this chunk:
 
         - ``node`` uint8 (0 = left, 1 = right, ...)
-        - ``t_node_s`` float64: the node's clock (unwrapped micros, in seconds) at the sample
+        - ``t_node_s`` float64: the node's clock (unwrapped micros, in seconds) at the sample; sample ``i`` of a
+          packet is at ``t_us + i * dt_us`` with ``dt_us`` estimated per node. Continuous per node: across a
+          node reset (or a clock jump the receiver clock does not explain) it carries on from its last value plus
+          the receiver-clock time elapsed
         - ``t_rx_s`` float64: the receiver's clock (unwrapped) when the packet arrived
         - ``seq`` uint16: the packet's sequence number
         - ``gyro_rad_s`` float64 (N, 3)
         - ``accel_m_s2`` float64 (N, 3), NaN where the packet carried no accelerometer
         """
     def events(self) -> list[dict[str, Any]]:
-        """Drain events seen since the last call, in stream order: ``{"kind": "node_status", "node", ...fields}``,
-        ``{"kind": "receiver_status", ...fields}``, ``{"kind": "gap", "node", "lost", "t_node_s"}``,
-        ``{"kind": "reset", "node", "t_node_s"}``."""
+        """Drain events seen since the last call, in stream order:
+
+        - ``{"kind": "node_status", "node", "seq", "t_node_s", "t_rx_s", "battery_mv", "reset_count",
+          "reset_cause", "sensor_id", "tx_failures", "fifo_overflows", "fw_version"}``
+        - ``{"kind": "receiver_status", "uptime_ms", "packets_rx", "rx_overflows", "serial_drops", "bad_packets",
+          "fw_version", "channel"}``
+        - ``{"kind": "gap", "node", "lost", "t_node_s"}`` (``t_node_s`` of the first packet after the gap)
+        - ``{"kind": "reset", "node", "t_node_s"}``
+
+        At most 65536 undrained events are kept (later ones are counted in ``stats["events_dropped"]``)."""
     @property
     def stats(self) -> dict[str, int]:
-        """Counters of docs/protocol.md section 3 (frames_ok, crc_errors, cobs_errors, bytes_skipped, ...)."""
+        """Counters of docs/protocol.md section 3: frames_ok, crc_errors, cobs_errors, bytes_skipped, bad_packets,
+        unknown_frames, packets_lost, gap_events, duplicates, node_resets, samples; plus bytes_in (fed),
+        bytes_ok (in accepted frames) and events_dropped. bytes_in = bytes_ok + bytes_skipped + the bytes of a
+        partial frame still waiting for its delimiter."""
     def reset(self) -> None:
         """Forget partial frames and per-node state (counters are kept)."""
 
 class FrameEncoder:
-    """Encodes one wheel node's packets into receiver serial frames (for the simulator and tests)."""
+    """Encodes one wheel node's packets into receiver serial frames (for the simulator and tests).
+
+    Raises FrameError for a node id outside 0..15 or a full scale / rate not in the protocol's tables.
+    """
 
     def __init__(self, node: int, gyro_fs_dps: int = 2000, accel_fs_g: int = 16, odr_hz: int = 1660) -> None: ...
     @property
-    def seq(self) -> int: ...
+    def seq(self) -> int:
+        """The sequence number the next packet carries (settable, to simulate resets or the 16-bit wrap)."""
+    @seq.setter
+    def seq(self, value: int) -> None: ...
     def encode(
-        self, t_node_us: int, rx_t_us: int, gyro_rad_s: F64, accel_m_s2: F64 | None = None
+        self, t_node_us: int, rx_t_us: int, gyro_rad_s: npt.ArrayLike, accel_m_s2: npt.ArrayLike | None = None
     ) -> bytes:
         """One packet (GYRO with 1..4 samples, or IMU with 1..2 when accel given), framed. Values are quantised
-        to the full scale (saturating). Advances ``seq``."""
+        to the full scale (saturating). Arrays of shape (N, 3) or (3,). Times are taken modulo 2^32 like
+        ``micros()``. Advances ``seq``. FrameError for a wrong number of samples or NaN."""
     def encode_status(
         self,
         t_node_us: int,
@@ -75,7 +99,8 @@ class FrameEncoder:
         tx_failures: int = 0,
         fifo_overflows: int = 0,
         fw_version: int = 1,
-    ) -> bytes: ...
+    ) -> bytes:
+        """A STATUS packet, framed. Advances ``seq``. FrameError if a field does not fit its width."""
 
 def encode_receiver_status(
     uptime_ms: int,
@@ -85,13 +110,23 @@ def encode_receiver_status(
     bad_packets: int = 0,
     fw_version: int = 1,
     channel: int = 76,
-) -> bytes: ...
-def crc16_ccitt(data: bytes) -> int: ...
+) -> bytes:
+    """The receiver's RECEIVER_STATUS frame. FrameError if a field does not fit its width."""
+
+def crc16_ccitt(data: bytes | bytearray | memoryview) -> int:
+    """CRC-16/CCITT-FALSE (check value of ``b"123456789"`` is 0x29B1)."""
 
 # --------------------------------------------------------------------------------------------- estimators
+# Non-finite samples are ignored by every estimator (the state is held and the previous output repeated).
+# Invalid parameters (non-finite, out of range, wrong shape or length) raise ParameterError naming the parameter.
+# Inputs are array-likes (float64 arrays are read without a copy); outputs are new float64 arrays.
 
 class GyroNoise:
-    """Physical gyro noise model. Presets from datasheets: ``GyroNoise.lsm6ds33()``, ``GyroNoise.l3gd20h()``."""
+    """Physical gyro noise model. Presets from datasheets: ``GyroNoise.lsm6ds33()``, ``GyroNoise.l3gd20h()``.
+
+    The presets' noise densities are the datasheets' typical values (7 mdps/sqrt(Hz), 0.011 dps/sqrt(Hz)); their
+    bias instability and rate random walk are typical consumer-MEMS values (not in the datasheets; assumed).
+    """
 
     def __init__(
         self, noise_density_dps_rthz: float, bias_instability_dps: float, rate_random_walk_dps_per_s_rthz: float
@@ -100,18 +135,35 @@ class GyroNoise:
     def lsm6ds33() -> GyroNoise: ...
     @staticmethod
     def l3gd20h() -> GyroNoise: ...
-    noise_density_dps_rthz: float
-    bias_instability_dps: float
-    rate_random_walk_dps_per_s_rthz: float
+    @property
+    def noise_density_dps_rthz(self) -> float: ...
+    @property
+    def bias_instability_dps(self) -> float: ...
+    @property
+    def rate_random_walk_dps_per_s_rthz(self) -> float: ...
     def white_variance_rad2_s2(self, sample_rate_hz: float) -> float:
-        """Per-sample variance of the white (ARW) noise at this rate, (rad/s)^2."""
+        """Per-sample variance of the white (ARW) noise at this rate, (rad/s)^2: ``(N deg->rad)^2 * fs``."""
+    def bias_walk_variance_rad2_s2(self, sample_rate_hz: float) -> float:
+        """Per-sample variance of the bias increment, (rad/s)^2: ``(K^2 + 2 B^2 / 100 s) / fs`` (rate random walk
+        plus a Gauss-Markov surrogate of bias instability with a 100 s correlation time)."""
 
 class BiasInit:
-    """Static bias initialisation, paper eqs. 1-3 (Lakshminarayan & Rao): run on 3-axis samples while still."""
+    """Static bias initialisation, paper eqs. 1-3 (Lakshminarayan & Rao): run on 3-axis samples while still.
 
-    def __init__(self, noise: GyroNoise, sample_rate_hz: float, initial_bias_rad_s: F64 | None = None) -> None: ...
-    def update(self, gyro_rad_s: F64) -> None: ...
-    def process(self, gyro_rad_s: F64) -> F64:
+    Default: per sample the linear standstill update (eq. 1 with omega = 0) followed by the pseudo-measurement
+    update of eqs. 2-3; ``pseudo_only=True`` runs eqs. 2-3 alone after a 32-sample warm-up (converges much more
+    slowly; see crates/speedcore/src/bias_init.rs for why).
+    """
+
+    def __init__(
+        self,
+        noise: GyroNoise,
+        sample_rate_hz: float,
+        initial_bias_rad_s: npt.ArrayLike | None = None,
+        pseudo_only: bool = False,
+    ) -> None: ...
+    def update(self, gyro_rad_s: npt.ArrayLike) -> None: ...
+    def process(self, gyro_rad_s: npt.ArrayLike) -> F64:
         """Batch of (N, 3) samples; returns the bias estimate after each sample, (N, 3)."""
     @property
     def bias_rad_s(self) -> F64: ...
@@ -119,11 +171,17 @@ class BiasInit:
     def covariance(self) -> F64: ...
     @property
     def count(self) -> int: ...
+    @property
+    def pseudo_only(self) -> bool: ...
     def reset(self) -> None: ...
 
 class KalmanRate:
     """2-state Kalman filter on [omega, b] (paper eqs. 4-12): steady-state gain from the Riccati iteration of
-    eqs. 6-8, then the discretised continuous-time filter of eqs. 9-12."""
+    eqs. 6-8, then the discretised continuous-time filter of eqs. 9-12.
+
+    ``q_omega=None`` chooses it for a 30 Hz bandwidth (capped at 0.07 * sample rate). The bias moves only with
+    the tiny ``q_bias`` share of the innovation: set it at standstill with ``set_bias`` (from ``BiasInit``).
+    """
 
     def __init__(
         self,
@@ -134,32 +192,68 @@ class KalmanRate:
     ) -> None: ...
     @staticmethod
     def steady_state_gain(q_omega: float, q_bias: float, r: float, iterations: int = 100000) -> tuple[float, float]:
-        """Eqs. 6-8 iterated offline (F = I): returns K_s = (k1, k2)."""
+        """Eqs. 6-8 iterated offline (F = I, from P = 0): returns K_s = (k1, k2). ParameterError if it has not
+        converged within ``iterations``."""
+    @staticmethod
+    def q_omega_for_bandwidth(bandwidth_hz: float, sample_rate_hz: float, noise: GyroNoise) -> float:
+        """The q_omega that gives this -3 dB bandwidth (lambda1 = k1 + k2 = 2 pi f / fs)."""
     @property
     def gain(self) -> tuple[float, float]: ...
+    @property
+    def bandwidth_hz(self) -> float:
+        """-3 dB bandwidth of the filter, (k1 + k2) * fs / (2 pi)."""
+    @property
+    def variances(self) -> tuple[float, float, float]:
+        """(q_omega, q_bias, r) of eq. 5."""
+    @property
+    def discrete_system(self) -> tuple[F64, F64]:
+        """(A (2, 2), B (2,)) of eqs. 10-11: X_{k+1} = A X_k + B z_k."""
+    @property
+    def state(self) -> tuple[float, float]:
+        """(omega_rad_s, bias_rad_s) now."""
     def update(self, z_rad_s: float) -> tuple[float, float]:
         """One sample of the axle gyro; returns (omega_rad_s, bias_rad_s)."""
-    def process(self, z_rad_s: F64) -> tuple[F64, F64]: ...
-    def set_bias(self, bias_rad_s: float) -> None: ...
+    def process(self, z_rad_s: npt.ArrayLike) -> tuple[F64, F64]: ...
+    def set_bias(self, bias_rad_s: float) -> None:
+        """Sets the bias keeping omega + b, so the rate estimate moves by the opposite amount at once."""
 
 class RlsRate:
-    """Recursive least squares with forgetting factor (paper eqs. 13-14), regressor x_n = [n, yhat_{n-1} - y_n]."""
+    """Recursive least squares with forgetting factor (paper eqs. 13-14), regressor x_n = [n, yhat_{n-1} - y_n].
+
+    Interpretation (crates/speedcore/src/rls_rate.rs): x_n = [tau_n, 1], a local linear model in time of the
+    measured rate, with tau_n = n / W scaled (W = 1 / (1 - forgetting)) and its origin moved every W samples;
+    yhat_{n-1} - y_n is the innovation of eq. 13. beta starts at [0, initial bias]; omega = yhat - bias, where the
+    bias is the static one (``set_bias``). The memory is W samples: 0.999 is 0.6 s at 1660 Hz (slow for vehicle
+    dynamics), 0.99 is 60 ms.
+    """
 
     def __init__(self, forgetting: float = 0.999, initial_bias_rad_s: float = 0.0, p0: float = 1.0) -> None: ...
     def update(self, z_rad_s: float) -> tuple[float, float]: ...
-    def process(self, z_rad_s: F64) -> tuple[F64, F64]: ...
+    def process(self, z_rad_s: npt.ArrayLike) -> tuple[F64, F64]: ...
     def set_bias(self, bias_rad_s: float) -> None: ...
+    @property
+    def state(self) -> tuple[float, float]:
+        """(omega_rad_s, bias_rad_s) now."""
+    @property
+    def forgetting(self) -> float: ...
+    @property
+    def window(self) -> int: ...
+    @property
+    def covariance_guards(self) -> int:
+        """How often the covariance wind-up / definiteness guard has acted."""
 
-def axle_rate(gyro_rad_s: F64, axle_axis: str) -> F64:
+def axle_rate(gyro_rad_s: npt.ArrayLike, axle_axis: str) -> F64:
     """The signed axle-axis component of (N, 3) samples; ``axle_axis`` is one of +x -x +y -y +z -z."""
 
 class DeadReckoning:
-    """Differential dead reckoning, paper eq. 16."""
+    """Differential dead reckoning, paper eq. 16 (midpoint heading); yaw kept wrapped to (-pi, pi]."""
 
     def __init__(self, track_width_m: float, x_m: float = 0.0, y_m: float = 0.0, yaw_rad: float = 0.0) -> None: ...
     def update(self, ds_left_m: float, ds_right_m: float) -> tuple[float, float, float]: ...
-    def process(self, ds_left_m: F64, ds_right_m: F64) -> tuple[F64, F64, F64]:
+    def process(self, ds_left_m: npt.ArrayLike, ds_right_m: npt.ArrayLike) -> tuple[F64, F64, F64]:
         """Integrates increments; returns x, y, yaw after each step."""
     def reset(self, x_m: float, y_m: float, yaw_rad: float) -> None: ...
     @property
     def pose(self) -> tuple[float, float, float]: ...
+    @property
+    def track_width_m(self) -> float: ...
