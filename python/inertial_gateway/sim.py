@@ -1,0 +1,1230 @@
+"""Simulated drives: a differential-drive vehicle with two rim-mounted inertial speed sensors, GPS and a compass.
+
+`simulate(scenario, seed)` returns a `Drive` (numpy arrays in memory); `write_drive(drive, out_dir)` writes it in the
+interchange layout of ``shared/interchange.md`` (imu.csv, gps.csv, heading.csv, vehicle.toml) plus truth.csv (and
+truth.json, the simulation's settings). ``inertial-gateway simulate --scenario NAME --out DRIVE`` does both;
+with ``--serial`` it plays the drive in real time into pseudo-terminals instead (see `serialsim`).
+
+Everything random comes from ``seed``: each noise source has its own generator derived from (seed, source name),
+so the same seed gives the same drive bit for bit, and changing one model does not reshuffle the others.
+
+Physical models (one section each below; the numbers are in the `*Model` dataclasses):
+
+Vehicle and path (unicycle / differential drive)
+    The path is a curvature profile over arc length s: straights, and turns of angle theta at radius R entered and
+    left through clothoid ramps of the curvature. Heading psi(s) = integral kappa ds, position = integral of
+    (cos psi, sin psi) ds, in UTM metres around a real origin (default near IIT Kharagpur, zone 45N). The speed
+    profile v(s) is the fastest one under each segment's speed limit with bounded acceleration and braking,
+    starting and ending each leg (between stops) at rest; time follows from dt = ds / v, then v(t) is smoothed
+    (0.4 s triangle) to bound the jerk. Wheel speeds: v_left = v (1 - kappa b / 2), v_right = v (1 + kappa b / 2)
+    with b the track width, so v = (v_l + v_r) / 2 and yaw rate = (v_r - v_l) / b = v kappa (paper eq. 16).
+    Wheel distance s_left = s - b/2 (psi - psi0) and wheel angle phi = s_wheel / r (no slip).
+
+Rim sensor kinematics (rigid wheel, vehicle frame x forward, y left, z up)
+    The wheel spins about its axle (+y, positive rolling forward) at spin = v_wheel / r and yaws with the vehicle at
+    omega_z: omega = spin e_y + omega_z e_z. In the wheel's body frame (b1, b2 in the wheel plane turning with phi,
+    b3 = e_y along the axle) the gyro reads (omega_z cos phi, -omega_z sin phi, spin): the axle axis sees the spin,
+    the two in-plane axes see the yaw rate turning with the wheel (their magnitude is |omega_z|). The accelerometer at
+    radius r_s on the rim reads the specific force f = a_center + alpha x p + omega x (omega x p) - g, with
+    a_center = (dv_wheel/dt, v_wheel omega_z, 0), alpha = (-spin omega_z, dspin/dt, domega_z/dt), g = (0, 0, -9.80665):
+    gravity turning with the wheel, the centripetal spin^2 r_s and the tangential terms.
+    Mounting: the vehicle.toml ``axle_axis`` (e.g. "-z") names the sensor axis k along the axle with the sign s that
+    reads positive rolling forward; sensor axis k = s b3, axis k+1 = b1, axis k+2 = s b2 (a proper rotation), with a
+    random mounting angle on the rim (phi0).
+
+Gyro errors (per axis, per wheel; paper eq. 1 G_meas = omega + b + eps, extended)
+    bias = turn-on bias + rate random walk + bias instability (Gauss-Markov, tau 100 s) + g-sensitivity G f;
+    plus white noise (ARW, per-sample variance from speedcore.GyroNoise), speed-dependent road vibration (band-limited
+    around the suspension/tyre resonance, RMS proportional to speed), then quantisation to the full-scale setting's
+    sensitivity (docs/protocol.md table) and saturation at +-32767 counts.
+    The noise numbers come from `speedcore.GyroNoise.lsm6ds33()` (the LSM6DS33 datasheet, 7 mdps/sqrt(Hz)).
+Accelerometer errors
+    turn-on bias, white noise (90 ug/sqrt(Hz), LSM6DS33 datasheet), vibration proportional to speed, quantisation at
+    the full scale (0.488 mg/LSB at +-16 g) and saturation.
+Timing and radio
+    Each IMU samples at ODR (1 + e) with its own oscillator error e; samples travel in radio packets of 4. A packet
+    is sent after its last sample; collisions (probability from docs/protocol.md section 4) cost auto-retransmit
+    delays, packets stay in order per node. Packets are lost independently (``loss_prob``) and in rare bursts; a
+    lost packet's samples are missing from imu.csv and show as a sequence gap on the serial stream. Node micros()
+    clocks and the receiver's have random offsets and drift (tens of ppm). imu.csv rows are interleaved in the
+    order the receiver would deliver them (packet arrival), stamped with the true sample time plus jitter.
+GPS (5 Hz)
+    position error = white noise + first-order Gauss-Markov wander (slowly correlated) + rare multipath outliers of
+    tens of metres (lasting one to a few fixes), plus short outages: fix = 0 (gps.csv writes them as 0,0 with
+    HDOP 99.99, as loggers do; readers must ignore such rows). HDOP wanders slowly and rises around outages.
+Compass / INS yaw
+    yaw = true yaw (true north, i.e. grid yaw plus the UTM meridian convergence) + offset + Gauss-Markov magnetic
+    wander + white noise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime as _dt
+import json
+import math
+import time
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from inertial_gateway.config import VehicleConfig, WheelConfig
+
+F64 = npt.NDArray[np.float64]
+
+G_M_S2 = 9.80665
+DEG = math.pi / 180.0
+WHEELS = ("left", "right")
+# docs/protocol.md: gyro full scale (dps) -> sensitivity (mdps/LSB); accelerometer full scale (g) -> mg/LSB
+GYRO_SENSITIVITY_MDPS = {125: 4.375, 245: 8.75, 500: 17.50, 1000: 35.0, 2000: 70.0}
+ACCEL_SENSITIVITY_MG = {2: 0.061, 4: 0.122, 8: 0.244, 16: 0.488}
+ODR_TABLE_HZ = (104, 208, 416, 833, 1660, 800, 400, 200)
+SAMPLES_PER_PACKET = 4
+KHARAGPUR_LAT_LON = (22.3149, 87.3105)  # IIT Kharagpur campus
+# Start of every simulated drive (drive t = 0), UTC; GPS epochs fall on whole 0.2 s of this clock.
+DRIVE_EPOCH_UTC = _dt.datetime(2024, 3, 15, 5, 30, 0, tzinfo=_dt.UTC)
+
+
+# ============================================================================================== models
+
+
+@dataclass(frozen=True)
+class GyroModel:
+    """Gyro error model of one rim sensor (all axes alike). Noise numbers default to the speedcore preset."""
+
+    preset: str = "lsm6ds33"  # speedcore.GyroNoise preset for white noise, bias instability and rate random walk
+    full_scale_dps: int = 2000
+    turn_on_bias_dps: float = 3.0  # sigma per axis; datasheet "zero-rate level" is +-10 dps typical (about 3 sigma)
+    bias_tau_s: float = 100.0  # correlation time of the bias-instability Gauss-Markov process
+    g_sensitivity_dps_per_g: float = 0.02  # sigma of each entry of the 3x3 g-sensitivity matrix (typical MEMS)
+
+
+@dataclass(frozen=True)
+class AccelModel:
+    """Accelerometer error model (LSM6DS33 datasheet numbers)."""
+
+    full_scale_g: int = 16
+    noise_density_ug_rthz: float = 90.0
+    turn_on_bias_mg: float = 20.0  # sigma per axis; datasheet zero-g level +-40 mg typical
+
+
+@dataclass(frozen=True)
+class VibrationModel:
+    """Road vibration seen by the rim sensor: band-limited noise with RMS proportional to speed."""
+
+    gyro_rad_s_per_m_s: float = 0.02  # in-plane angular vibration RMS per m/s of wheel speed
+    gyro_axle_factor: float = 0.5  # torsional (axle-axis) vibration relative to the in-plane axes
+    accel_m_s2_per_m_s: float = 0.5
+    resonance_hz: float = 12.0  # tyre / suspension resonance
+    q: float = 1.5  # quality factor of the resonance
+
+
+@dataclass(frozen=True)
+class RadioModel:
+    """Radio link and clocks (docs/protocol.md section 4)."""
+
+    loss_prob: float = 0.003  # independent loss of a packet after all retries
+    burst_rate_hz: float = 1.0 / 60.0  # rate of loss bursts (interference)
+    burst_s: tuple[float, float] = (0.01, 0.1)  # duration range of a burst (every packet in it is lost)
+    collision_prob: float = 0.24  # first transmission collides with the other node's
+    retry_delay_us: tuple[float, float] = (250.0, 500.0)  # auto-retransmit delay, left and right node
+    packet_air_us: float = 461.0  # one acknowledged transmission
+    odr_error_sigma: float = 0.002  # IMU oscillator: relative ODR error
+    node_drift_ppm_sigma: float = 20.0  # node and receiver micros() clocks
+    timestamp_jitter_s: float = 1e-4  # imu.csv timestamps: jitter of the logger's time sync
+
+
+@dataclass(frozen=True)
+class GpsModel:
+    """Consumer GNSS receiver (the paper: "GPS data is usually off by at least 5 m" in India)."""
+
+    rate_hz: float = 5.0
+    white_m: float = 1.5  # per axis
+    wander_m: float = 3.0  # per axis, Gauss-Markov
+    wander_tau_s: float = 60.0
+    outlier_prob: float = 0.01  # per fix, start of a multipath episode
+    outlier_m: tuple[float, float] = (15.0, 50.0)
+    outlier_len: tuple[int, int] = (1, 3)  # fixes
+    outage_rate_hz: float = 1.0 / 90.0  # fix = 0 episodes
+    outage_s: tuple[float, float] = (0.6, 3.0)
+    hdop: tuple[float, float] = (0.8, 1.6)
+    alt_m: float = 30.0  # above mean sea level (Kharagpur)
+    geoid_sep_m: float = -63.0
+    latency_s: float = 0.08  # serial: a fix is sent this long after its epoch
+
+
+@dataclass(frozen=True)
+class HeadingModel:
+    """Compass / INS yaw."""
+
+    rate_hz: float = 10.0
+    offset_deg: float = 1.5
+    wander_deg: float = 1.0  # Gauss-Markov
+    wander_tau_s: float = 100.0
+    white_deg: float = 0.3
+
+
+@dataclass(frozen=True)
+class VehicleModel:
+    """Geometry of the simulated vehicle and of its rim sensors."""
+
+    name: str = "husky"
+    track_width_m: float = 0.555
+    radius_m: float = 0.1651
+    axle_axis: tuple[str, str] = ("+z", "-z")  # left, right
+    rim_sensor_radius_m: float = 0.08  # distance of the IMU from the axle
+    accel_m_s2: float = 0.8
+    brake_m_s2: float = 1.0
+    clothoid_m: float = 1.0  # length of the curvature ramps into and out of a turn
+
+
+@dataclass(frozen=True)
+class Stand:
+    """Standing still (bias initialisation at the start, or a stop)."""
+
+    duration_s: float
+
+
+@dataclass(frozen=True)
+class Straight:
+    length_m: float
+    speed_m_s: float
+
+
+@dataclass(frozen=True)
+class Turn:
+    """A turn of ``angle_deg`` (positive left, counter-clockwise) at ``radius_m``."""
+
+    angle_deg: float
+    radius_m: float
+    speed_m_s: float
+
+
+Segment = Stand | Straight | Turn
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    description: str
+    vehicle: VehicleModel
+    segments: tuple[Segment, ...]
+    yaw0_enu: float = 0.3  # initial heading (rad, ENU, grid)
+    origin_lat_lon: tuple[float, float] = KHARAGPUR_LAT_LON
+    gyro: GyroModel = GyroModel()
+    accel: AccelModel = AccelModel()
+    vibration: VibrationModel = VibrationModel()
+    radio: RadioModel = RadioModel()
+    gps: GpsModel = GpsModel()
+    heading: HeadingModel = HeadingModel()
+
+
+HUSKY = VehicleModel()
+CAR = VehicleModel(
+    name="car",
+    track_width_m=1.45,
+    radius_m=0.30,
+    axle_axis=("+y", "-x"),
+    rim_sensor_radius_m=0.18,
+    accel_m_s2=1.5,
+    brake_m_s2=2.5,
+    clothoid_m=4.0,
+)
+
+
+def _husky_loop() -> Scenario:
+    # Rounded rectangle 68 m x 44 m with four identical 90-degree corners (R 4 m): it closes exactly; 249 m.
+    corner = Turn(90.0, 4.0, 1.2)
+    segs: tuple[Segment, ...] = (
+        Stand(10.0),
+        Straight(34.0, 2.0),
+        Stand(4.0),
+        Straight(34.0, 2.0),
+        corner,
+        Straight(44.0, 2.0),
+        corner,
+        Straight(34.0, 1.5),
+        Straight(34.0, 2.2),
+        corner,
+        Straight(22.0, 2.0),
+        Stand(3.0),
+        Straight(22.0, 2.0),
+        corner,
+        Stand(5.0),
+    )
+    return Scenario(
+        "husky-loop",
+        "Clearpath Husky, 249 m loop at about 2 m/s (the paper's test): standstill, stops, four turns, speed change",
+        HUSKY,
+        segs,
+        yaw0_enu=0.3,
+    )
+
+
+def _car() -> Scenario:
+    segs: tuple[Segment, ...] = (
+        Stand(15.0),
+        Straight(150.0, 8.0),
+        Turn(-90.0, 15.0, 4.0),
+        Straight(150.0, 8.0),
+        Straight(60.0, 5.0),
+        Straight(120.0, 8.0),
+        Stand(8.0),
+        Turn(90.0, 10.0, 3.5),
+        Straight(200.0, 6.0),
+        Turn(30.0, 40.0, 6.0),
+        Turn(-30.0, 40.0, 6.0),
+        Straight(250.0, 8.0),
+        Turn(180.0, 12.0, 3.5),
+        Straight(400.0, 8.0),
+        Stand(5.0),
+        Turn(-90.0, 15.0, 4.0),
+        Straight(150.0, 7.0),
+        Stand(10.0),
+    )
+    return Scenario(
+        "car",
+        "Car-sized vehicle (track 1.45 m, radius 0.30 m) up to 8 m/s, 1.6 km, with a disturbed compass",
+        CAR,
+        segs,
+        yaw0_enu=-2.2,
+        vibration=VibrationModel(gyro_rad_s_per_m_s=0.005, accel_m_s2_per_m_s=0.2, resonance_hz=15.0),
+        radio=RadioModel(loss_prob=0.005),
+        heading=HeadingModel(offset_deg=-12.0, wander_deg=5.0, wander_tau_s=60.0, white_deg=0.8),
+    )
+
+
+def _short() -> Scenario:
+    segs: tuple[Segment, ...] = (
+        Stand(4.0),
+        Straight(10.0, 1.8),
+        Turn(90.0, 3.0, 1.2),
+        Straight(7.0, 2.0),
+        Stand(1.5),
+        Turn(-45.0, 3.0, 1.2),
+        Straight(3.0, 1.5),
+        Stand(2.0),
+    )
+    return Scenario("short", "Husky, 29 m quick drive of about 30 s for tests", HUSKY, segs, yaw0_enu=1.0)
+
+
+SCENARIOS = {"husky-loop": _husky_loop, "car": _car, "short": _short}
+
+
+def get_scenario(name: str) -> Scenario:
+    """The named built-in scenario (``husky-loop``, ``car``, ``short``)."""
+    try:
+        return SCENARIOS[name]()
+    except KeyError:
+        raise ValueError(f"unknown scenario {name!r} (known: {', '.join(SCENARIOS)})") from None
+
+
+def scaled(scenario: Scenario, duration_scale: float) -> Scenario:
+    """The scenario with straight lengths and standstill durations multiplied by ``duration_scale`` (turns kept).
+
+    Standstills of 3 s or more stay at least 3 s (the bias initialisation needs 2 s of rest)."""
+    if duration_scale <= 0:
+        raise ValueError("duration_scale must be positive")
+    segs: list[Segment] = []
+    for seg in scenario.segments:
+        if isinstance(seg, Stand):
+            d = seg.duration_s * duration_scale
+            segs.append(Stand(max(3.0, d) if seg.duration_s >= 3.0 else d))
+        elif isinstance(seg, Straight):
+            segs.append(Straight(seg.length_m * duration_scale, seg.speed_m_s))
+        else:
+            segs.append(seg)
+    return dataclasses.replace(scenario, segments=tuple(segs))
+
+
+# ============================================================================================== noise presets
+
+
+@dataclass(frozen=True)
+class GyroNoiseNumbers:
+    noise_density_dps_rthz: float
+    bias_instability_dps: float
+    rate_random_walk_dps_per_s_rthz: float
+    white_variance_rad2_s2: float  # per sample at the simulated rate
+
+
+def gyro_noise_numbers(preset: str, sample_rate_hz: float) -> GyroNoiseNumbers:
+    """The noise of a gyro preset from `speedcore.GyroNoise` (the one source of these numbers)."""
+    from inertial_gateway import speedcore
+
+    noise = getattr(speedcore.GyroNoise, preset)()
+    return GyroNoiseNumbers(
+        float(noise.noise_density_dps_rthz),
+        float(noise.bias_instability_dps),
+        float(noise.rate_random_walk_dps_per_s_rthz),
+        float(noise.white_variance_rad2_s2(sample_rate_hz)),
+    )
+
+
+# ============================================================================================== randomness
+
+
+def _rng(seed: int, what: str) -> np.random.Generator:
+    """An independent generator per noise source: (seed, crc32(name))."""
+    return np.random.default_rng([int(seed) & 0xFFFFFFFF, zlib.crc32(what.encode())])
+
+
+def gauss_markov(rng: np.random.Generator, t: F64, sigma: float, tau_s: float, dims: int = 1) -> F64:
+    """First-order Gauss-Markov process (stationary, std ``sigma``, correlation time ``tau_s``) at times ``t``.
+
+    Generated exactly at the given (sorted) times: x_k = e^(-dt/tau) x_(k-1) + sqrt(1 - e^(-2 dt/tau)) sigma w_k.
+    Returns (len(t), dims)."""
+    n = len(t)
+    out = np.zeros((n, dims))
+    if n == 0 or sigma == 0:
+        return out
+    w = rng.standard_normal((n, dims))
+    dt = np.diff(t, prepend=t[0])
+    phi = np.exp(-dt / tau_s)
+    q = sigma * np.sqrt(1.0 - phi**2)
+    x = sigma * w[0]
+    out[0] = x
+    for k in range(1, n):  # at coarse rates only (GPS, heading, the bias grid): a few thousand steps
+        x = phi[k] * x + q[k] * w[k]
+        out[k] = x
+    return out
+
+
+def band_noise(rng: np.random.Generator, n: int, rate_hz: float, f0_hz: float, q: float, dims: int) -> F64:
+    """Unit-RMS noise shaped by a second-order resonance at ``f0_hz`` (FFT filtering of white noise), (n, dims)."""
+    if n == 0:
+        return np.zeros((0, dims))
+    w = rng.standard_normal((n, dims))
+    spec = np.fft.rfft(w, axis=0)
+    f = np.fft.rfftfreq(n, 1.0 / rate_hz)
+    # band-pass |H| of a resonator: (f f0 / Q) / sqrt((f0^2 - f^2)^2 + (f f0 / Q)^2)
+    h = (f * f0_hz / q) / np.sqrt((f0_hz**2 - f**2) ** 2 + (f * f0_hz / q) ** 2 + 1e-30)
+    x = np.fft.irfft(spec * h[:, None], n=n, axis=0)
+    rms = np.sqrt(np.mean(x**2, axis=0))
+    return x / np.where(rms > 0, rms, 1.0)
+
+
+# ============================================================================================== path and motion
+
+
+@dataclass
+class Path2D:
+    """The path on an arc-length grid (local frame, origin at the start, heading psi relative to the start)."""
+
+    s: F64
+    kappa: F64
+    dkappa_ds: F64
+    psi: F64
+    x: F64
+    y: F64
+    vlim: F64
+    length_m: float
+
+
+@dataclass
+class Motion:
+    """The vehicle's motion on a uniform time grid: arc length, speed, acceleration."""
+
+    dt_s: float
+    t: F64
+    s: F64
+    v: F64
+    a: F64
+    duration_s: float
+
+
+def build_path(
+    segments: tuple[Segment, ...], clothoid_m: float, ds: float = 0.01
+) -> tuple[Path2D, list[tuple[float, float]]]:
+    """Curvature profile over arc length, integrated to heading and position. Returns the path and the stops
+    (arc length, duration) in order, including the initial and final standstill."""
+    pieces: list[tuple[float, float, float, float, float]] = []  # (s0, length, kappa_max, ramp, speed)
+    stops: list[tuple[float, float]] = []
+    s0 = 0.0
+    for seg in segments:
+        if isinstance(seg, Stand):
+            stops.append((s0, seg.duration_s))
+        elif isinstance(seg, Straight):
+            pieces.append((s0, seg.length_m, 0.0, 0.0, seg.speed_m_s))
+            s0 += seg.length_m
+        else:
+            theta = abs(seg.angle_deg) * DEG
+            ramp = min(clothoid_m, 0.5 * theta * seg.radius_m)
+            length = theta * seg.radius_m + ramp  # ramps in and out, each adds half its length of full curvature
+            kmax = math.copysign(1.0 / seg.radius_m, seg.angle_deg)
+            pieces.append((s0, length, kmax, ramp, seg.speed_m_s))
+            s0 += length
+    total = s0
+    n = math.ceil(total / ds) + 1
+    s = np.linspace(0.0, total, n)
+    kappa = np.zeros(n)
+    vlim = np.zeros(n)
+    for p0, length, kmax, ramp, speed in pieces:
+        m = (s >= p0 - 1e-9) & (s <= p0 + length + 1e-9)
+        u = s[m] - p0
+        if kmax != 0.0:
+            shape = np.clip(np.minimum(u, length - u) / ramp, 0.0, 1.0)
+            kappa[m] = kmax * shape
+        vlim[m] = np.where(vlim[m] > 0, np.minimum(vlim[m], speed), speed)
+    # heading and position by trapezoidal integration (kappa is piecewise linear: exact heading at grid points)
+    dsv = np.diff(s)
+    psi = np.concatenate(([0.0], np.cumsum(0.5 * (kappa[1:] + kappa[:-1]) * dsv)))
+    # position: integrate the chord of each step at the mid heading (second-order accurate)
+    psi_mid = 0.5 * (psi[1:] + psi[:-1])
+    x = np.concatenate(([0.0], np.cumsum(np.cos(psi_mid) * dsv)))
+    y = np.concatenate(([0.0], np.cumsum(np.sin(psi_mid) * dsv)))
+    dkappa = np.gradient(kappa, s)
+    return Path2D(s, kappa, dkappa, psi, x, y, vlim, total), stops
+
+
+def _leg_speed(s: F64, vlim: F64, accel: float, brake: float) -> F64:
+    """Fastest speed profile over a leg under vlim with |dv/dt| bounds, at rest at both ends (vectorised passes):
+    forward v^2(s_i) = min_j<=i (vlim_j^2 + 2 a (s_i - s_j)), backward likewise with the braking bound."""
+    lim2 = vlim**2
+    lim2[0] = 0.0
+    lim2[-1] = 0.0
+    fwd = 2 * accel * s + np.minimum.accumulate(lim2 - 2 * accel * s)
+    bwd = -2 * brake * s + np.minimum.accumulate((lim2 + 2 * brake * s)[::-1])[::-1]
+    return np.sqrt(np.maximum(np.minimum(fwd, bwd), 0.0))
+
+
+def build_motion(path: Path2D, stops: list[tuple[float, float]], vehicle: VehicleModel, dt_s: float = 1e-3) -> Motion:
+    """Speed profile along the path with the stops, on a uniform time grid."""
+    # split the path into legs at the stops
+    stop_s = sorted({0.0, path.length_m, *[p for p, _ in stops]})
+    dwell = {p: 0.0 for p in stop_s}
+    for p, d in stops:
+        dwell[p] += d
+    t_tab: list[F64] = []
+    s_tab: list[F64] = []
+    v_tab: list[F64] = []
+    t_now = 0.0
+    for i, p in enumerate(stop_s):
+        if dwell[p] > 0 or i == 0:
+            t_tab.append(np.array([t_now, t_now + dwell[p]]))
+            s_tab.append(np.array([p, p]))
+            v_tab.append(np.zeros(2))
+            t_now += dwell[p]
+        if i + 1 == len(stop_s):
+            break
+        q = stop_s[i + 1]
+        m = (path.s > p) & (path.s < q)
+        s_leg = np.concatenate(([p], path.s[m], [q]))
+        vl = np.concatenate(([0.0], path.vlim[m], [0.0]))
+        v_leg = _leg_speed(s_leg - p, vl, vehicle.accel_m_s2, vehicle.brake_m_s2)
+        dt_leg = 2.0 * np.diff(s_leg) / np.maximum(v_leg[1:] + v_leg[:-1], 1e-9)
+        t_leg = t_now + np.concatenate(([0.0], np.cumsum(dt_leg)))
+        t_tab.append(t_leg[1:])
+        s_tab.append(s_leg[1:])
+        v_tab.append(v_leg[1:])
+        t_now = float(t_leg[-1])
+    if dwell[stop_s[-1]] > 0:
+        t_tab.append(np.array([t_now + dwell[stop_s[-1]]]))
+        s_tab.append(np.array([path.length_m]))
+        v_tab.append(np.zeros(1))
+        t_now += dwell[stop_s[-1]]
+    tt = np.concatenate(t_tab)
+    vv = np.concatenate(v_tab)
+    duration = t_now
+    t = np.arange(0.0, duration + dt_s / 2, dt_s)
+    v = np.interp(t, tt, vv)
+    # bound the jerk: two passes of a 0.2 s moving average (a 0.4 s triangle), preserving the distance
+    k = max(1, round(0.2 / dt_s))
+    for _ in range(2):
+        c = np.concatenate(([0.0], np.cumsum(v)))
+        lo = np.clip(np.arange(len(v)) - k // 2, 0, len(v))
+        hi = np.clip(lo + k, 0, len(v))
+        v = (c[hi] - c[lo]) / np.maximum(hi - lo, 1)
+    v[0] = 0.0
+    v[-1] = 0.0
+    s = np.concatenate(([0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * dt_s)))
+    s *= path.length_m / max(s[-1], 1e-12)  # the smoothing loses a hair at the ends; keep the path length exact
+    a = np.gradient(v, dt_s)
+    return Motion(dt_s, t, s, v, a, duration)
+
+
+@dataclass
+class Kinematics:
+    """Vehicle kinematics at arbitrary times (vectorised lookups into the path and the motion)."""
+
+    path: Path2D
+    motion: Motion
+    track_width_m: float
+
+    def at(self, t: F64) -> dict[str, F64]:
+        m, p = self.motion, self.path
+        s = np.interp(t, m.t, m.s)
+        v = np.interp(t, m.t, m.v)
+        a = np.interp(t, m.t, m.a)
+        kappa = np.interp(s, p.s, p.kappa)
+        dk = np.interp(s, p.s, p.dkappa_ds)
+        psi = np.interp(s, p.s, p.psi)
+        x = np.interp(s, p.s, p.x)
+        y = np.interp(s, p.s, p.y)
+        wz = v * kappa  # yaw rate
+        dwz = a * kappa + v * v * dk
+        return {"s": s, "v": v, "a": a, "kappa": kappa, "dkappa": dk, "psi": psi, "x": x, "y": y, "wz": wz, "dwz": dwz}
+
+    def wheel(self, k: dict[str, F64], side: int) -> dict[str, F64]:
+        """Per-wheel quantities (side -1 left, +1 right): distance, speed and tangential acceleration."""
+        h = side * 0.5 * self.track_width_m
+        return {
+            "s": k["s"] + h * k["psi"],
+            "v": k["v"] * (1.0 + h * k["kappa"]),
+            "a": k["a"] * (1.0 + h * k["kappa"]) + h * k["v"] ** 2 * k["dkappa"],
+        }
+
+
+# ============================================================================================== sensors
+
+
+def axis_index(axle_axis: str) -> tuple[int, float]:
+    """'+z' -> (2, +1.0)."""
+    if len(axle_axis) != 2 or axle_axis[0] not in "+-" or axle_axis[1] not in "xyz":
+        raise ValueError(f"axle_axis must be one of +x -x +y -y +z -z, got {axle_axis!r}")
+    return "xyz".index(axle_axis[1]), (1.0 if axle_axis[0] == "+" else -1.0)
+
+
+def body_to_sensor(v_body: F64, axle_axis: str) -> F64:
+    """Map (N, 3) wheel-body components (b1, b2, b3 = axle) to the sensor axes of this mounting (a rotation)."""
+    k, sign = axis_index(axle_axis)
+    out = np.empty_like(v_body)
+    out[:, k] = sign * v_body[:, 2]
+    out[:, (k + 1) % 3] = v_body[:, 0]
+    out[:, (k + 2) % 3] = sign * v_body[:, 1]
+    return out
+
+
+def rim_kinematics(
+    wz: F64, dwz: F64, s_w: F64, v_w: F64, a_w: F64, radius_m: float, r_sensor_m: float, phi0: float
+) -> tuple[F64, F64]:
+    """Ideal gyro (rad/s) and specific force (m/s^2) of a rim sensor in the wheel-body frame (b1, b2, b3 = axle)."""
+    spin = v_w / radius_m
+    dspin = a_w / radius_m
+    phi = phi0 + s_w / radius_m
+    c, sn = np.cos(phi), np.sin(phi)
+    n = len(wz)
+    # body axes in the vehicle frame: b1 = (sin phi, 0, cos phi), b2 = (cos phi, 0, -sin phi), b3 = e_y
+    b1 = np.stack([sn, np.zeros(n), c], axis=1)
+    b2 = np.stack([c, np.zeros(n), -sn], axis=1)
+    omega = np.stack([np.zeros(n), spin, wz], axis=1)
+    alpha = np.stack([-spin * wz, dspin, dwz], axis=1)
+    p = r_sensor_m * b1
+    a_center = np.stack([a_w, v_w * wz, np.zeros(n)], axis=1)
+    a_p = a_center + np.cross(alpha, p) + np.cross(omega, np.cross(omega, p))
+    f = a_p + np.array([0.0, 0.0, G_M_S2])  # specific force = a - g, g = (0, 0, -9.80665)
+    gyro_body = np.stack([wz * c, -wz * sn, spin], axis=1)
+    f_body = np.stack([np.einsum("ij,ij->i", f, b1), np.einsum("ij,ij->i", f, b2), f[:, 1]], axis=1)
+    return gyro_body, f_body
+
+
+@dataclass
+class WheelStream:
+    """Every sample one rim sensor produced (lost packets included), and its radio packets.
+
+    Sample arrays are per sample (M); packet arrays per GYRO packet (P); status arrays per node STATUS packet."""
+
+    name: str
+    node: int
+    axle_axis: str
+    odr_hz: float  # the IMU's actual rate
+    t_true: F64  # true sample times (drive clock)
+    gyro_rad_s: F64  # (M, 3) measured, quantised
+    accel_m_s2: F64  # (M, 3) measured, quantised
+    gyro_true_rad_s: F64 | None  # (M, 3) kinematic, noise free
+    gyro_bias_rad_s: F64 | None  # (M, 3) total bias (turn-on, random walk, instability, g-sensitivity)
+    pkt_first: npt.NDArray[np.int64]  # first sample index of each packet
+    pkt_n: npt.NDArray[np.int64]  # samples in each packet (4, the last may be fewer)
+    pkt_t_arrival: F64  # arrival at the receiver (drive clock)
+    pkt_lost: npt.NDArray[np.bool_]
+    status_t: F64  # node STATUS packets: sending time (drive clock)
+    status_after_pkt: npt.NDArray[np.int64]  # sent right after this GYRO packet (seq order)
+    status_lost: npt.NDArray[np.bool_]
+    status_t_arrival: F64
+    clock_offset_us: float  # node micros() at drive t = 0 (mod 2^32)
+    clock_drift_ppm: float
+    battery_mv: F64  # at each status packet
+
+    def node_us(self, t: F64) -> npt.NDArray[np.uint32]:
+        """The node's micros() at drive times ``t`` (wrapping u32)."""
+        us = self.clock_offset_us + np.asarray(t) * (1.0 + self.clock_drift_ppm * 1e-6) * 1e6
+        return (np.floor(us).astype(np.int64) & 0xFFFFFFFF).astype(np.uint32)
+
+
+@dataclass
+class ImuTable:
+    """The rows of imu.csv: received samples of both wheels in delivery order."""
+
+    t: F64  # common-clock timestamp (true sample time + jitter)
+    t_true: F64
+    wheel: npt.NDArray[np.uint8]  # 0 left, 1 right
+    gyro_rad_s: F64
+    accel_m_s2: F64
+    gyro_true_rad_s: F64 | None
+    gyro_bias_rad_s: F64 | None
+
+
+@dataclass
+class Drive:
+    """A simulated drive in memory. Positions are UTM metres (easting x, northing y) in ``utm_epsg``."""
+
+    scenario: str
+    seed: int
+    rate_hz: float
+    vehicle: VehicleConfig
+    utm_epsg: int
+    utm_zone: str
+    origin_lat_lon: tuple[float, float]
+    epoch_utc: _dt.datetime
+    duration_s: float
+    wheels: tuple[WheelStream, WheelStream]
+    imu: ImuTable
+    # GPS at 5 Hz: fix 0 rows carry NaN position
+    gps_t: F64
+    gps_lat: F64
+    gps_lon: F64
+    gps_alt: F64
+    gps_fix: npt.NDArray[np.int64]
+    gps_hdop: F64
+    gps_num_sv: npt.NDArray[np.int64]
+    gps_outlier: npt.NDArray[np.bool_]
+    gps_err_east_m: F64  # error of the reported fix (white + wander + outlier)
+    gps_err_north_m: F64
+    gps_speed_m_s: F64
+    gps_course_deg: F64
+    heading_t: F64
+    heading_yaw_enu: F64
+    # truth at 100 Hz
+    truth_t: F64
+    truth_x: F64
+    truth_y: F64
+    truth_yaw: F64  # ENU, grid, wrapped to [-pi, pi)
+    truth_v_left: F64
+    truth_v_right: F64
+    meta: dict[str, Any] = field(default_factory=dict)
+    receiver_clock_offset_us: float = 0.0  # receiver micros() at drive t = 0
+    receiver_clock_drift_ppm: float = 0.0
+
+    def receiver_us(self, t: F64) -> npt.NDArray[np.uint32]:
+        """The receiver's micros() at drive times ``t`` (wrapping u32)."""
+        us = self.receiver_clock_offset_us + np.asarray(t) * (1.0 + self.receiver_clock_drift_ppm * 1e-6) * 1e6
+        return (np.floor(us).astype(np.int64) & 0xFFFFFFFF).astype(np.uint32)
+
+    def truth_at(self, t: F64) -> dict[str, F64]:
+        """Truth interpolated at drive times ``t`` (yaw unwrapped before interpolating)."""
+        t = np.asarray(t, dtype=float)
+        yaw = np.unwrap(self.truth_yaw)
+        return {
+            "x": np.interp(t, self.truth_t, self.truth_x),
+            "y": np.interp(t, self.truth_t, self.truth_y),
+            "yaw": _wrap(np.interp(t, self.truth_t, yaw)),
+            "v_left": np.interp(t, self.truth_t, self.truth_v_left),
+            "v_right": np.interp(t, self.truth_t, self.truth_v_right),
+        }
+
+
+def _wrap(a: F64) -> F64:
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def utm_epsg_for(lat: float, lon: float) -> tuple[int, str]:
+    """EPSG code and name ('45N') of the standard UTM zone of a point."""
+    zone = int((lon + 180.0) // 6.0) % 60 + 1
+    north = lat >= 0
+    return (32600 if north else 32700) + zone, f"{zone}{'N' if north else 'S'}"
+
+
+def _quantise(x: F64, lsb: float) -> F64:
+    counts = np.clip(np.rint(x / lsb), -32768, 32767)
+    return counts * lsb
+
+
+def _simulate_wheel(
+    sc: Scenario,
+    kin: Kinematics,
+    side_index: int,
+    seed: int,
+    rate_hz: float,
+    duration_s: float,
+    keep_components: bool,
+) -> WheelStream:
+    name = WHEELS[side_index]
+    side = -1 if side_index == 0 else 1
+    veh, radio = sc.vehicle, sc.radio
+    rng_t = _rng(seed, f"{name}/timing")
+    odr = rate_hz * (1.0 + radio.odr_error_sigma * rng_t.standard_normal())
+    period = 1.0 / odr
+    t_first = rng_t.uniform(0.0, period)
+    m = math.floor((duration_s - t_first) / period) + 1
+    t_true: F64 = t_first + np.arange(m, dtype=np.float64) * period
+
+    k = kin.at(t_true)
+    w = kin.wheel(k, side)
+    phi0 = _rng(seed, f"{name}/mount").uniform(0, 2 * math.pi)
+    gyro_body = np.empty((m, 3))
+    f_body = np.empty((m, 3))
+    for i in range(0, m, 200_000):  # in blocks: the rigid-body terms need a dozen (n, 3) temporaries
+        sl = slice(i, i + 200_000)
+        gyro_body[sl], f_body[sl] = rim_kinematics(
+            k["wz"][sl], k["dwz"][sl], w["s"][sl], w["v"][sl], w["a"][sl], veh.radius_m, veh.rim_sensor_radius_m, phi0
+        )
+    axle = veh.axle_axis[side_index]
+    gyro_true = body_to_sensor(gyro_body, axle)
+    f_true = body_to_sensor(f_body, axle)
+
+    # ---- gyro errors (paper eq. 1 extended: omega + b(t) + eps)
+    gm = sc.gyro
+    noise = gyro_noise_numbers(gm.preset, rate_hz)
+    rng_b = _rng(seed, f"{name}/gyro-bias")
+    bias0 = gm.turn_on_bias_dps * DEG * rng_b.standard_normal(3)
+    # rate random walk and bias instability on a 10 Hz grid, interpolated (both are slow)
+    t_grid = np.arange(0.0, duration_s + 0.2, 0.1)
+    rrw = noise.rate_random_walk_dps_per_s_rthz * DEG * math.sqrt(0.1)
+    walk = np.cumsum(rrw * rng_b.standard_normal((len(t_grid), 3)), axis=0)
+    walk -= walk[0]
+    instab = gauss_markov(rng_b, t_grid, noise.bias_instability_dps * DEG, gm.bias_tau_s, 3)
+    slow = walk + instab
+    bias = bias0 + np.stack([np.interp(t_true, t_grid, slow[:, i]) for i in range(3)], axis=1)
+    gsens = gm.g_sensitivity_dps_per_g * DEG / G_M_S2 * rng_b.standard_normal((3, 3))  # (rad/s) per (m/s^2)
+    bias += f_true @ gsens.T
+    rng_n = _rng(seed, f"{name}/gyro-noise")
+    white = math.sqrt(noise.white_variance_rad2_s2) * rng_n.standard_normal((m, 3))
+    vib = sc.vibration
+    speed = np.abs(w["v"])
+    shape = band_noise(_rng(seed, f"{name}/vibration"), m, odr, vib.resonance_hz, vib.q, 6)
+    vib_gyro = shape[:, :3] * (vib.gyro_rad_s_per_m_s * speed)[:, None]
+    k_ax, _ = axis_index(axle)
+    vib_gyro[:, k_ax] *= vib.gyro_axle_factor
+    lsb_g = GYRO_SENSITIVITY_MDPS[gm.full_scale_dps] * 1e-3 * DEG
+    gyro = _quantise(gyro_true + bias + white + vib_gyro, lsb_g)
+
+    # ---- accelerometer
+    am = sc.accel
+    rng_a = _rng(seed, f"{name}/accel")
+    a_bias = am.turn_on_bias_mg * 1e-3 * G_M_S2 * rng_a.standard_normal(3)
+    # per-sample sigma = density * sqrt(rate), the convention of speedcore.GyroNoise.white_variance_rad2_s2
+    a_white = am.noise_density_ug_rthz * 1e-6 * G_M_S2 * math.sqrt(odr) * rng_a.standard_normal((m, 3))
+    a_vib = shape[:, 3:] * (vib.accel_m_s2_per_m_s * speed)[:, None]
+    lsb_a = ACCEL_SENSITIVITY_MG[am.full_scale_g] * 1e-3 * G_M_S2
+    accel = _quantise(f_true + a_bias + a_white + a_vib, lsb_a)
+
+    # ---- packets and radio
+    n_pkt = (m + SAMPLES_PER_PACKET - 1) // SAMPLES_PER_PACKET
+    pkt_first = np.arange(n_pkt, dtype=np.int64) * SAMPLES_PER_PACKET
+    pkt_n = np.minimum(SAMPLES_PER_PACKET, m - pkt_first)
+    t_ready = t_true[pkt_first + pkt_n - 1] + 150e-6  # FIFO read and packet assembly after the last sample
+    rng_r = _rng(seed, f"{name}/radio")
+    retries = rng_r.geometric(1.0 - radio.collision_prob, n_pkt) - 1
+    air = radio.packet_air_us * 1e-6
+    delay = air + retries * (radio.retry_delay_us[side_index] * 1e-6 + air)
+    t_arr = t_ready + delay
+    # the node sends one packet at a time: a packet cannot arrive before the previous one plus its airtime
+    t_arr = np.maximum.accumulate(t_arr - np.arange(n_pkt) * air) + np.arange(n_pkt) * air
+    lost = rng_r.random(n_pkt) < radio.loss_prob
+    n_bursts = rng_r.poisson(radio.burst_rate_hz * duration_s)
+    for t_burst in rng_r.uniform(0.0, duration_s, n_bursts):
+        length = rng_r.uniform(*radio.burst_s)
+        lost[(t_ready >= t_burst) & (t_ready < t_burst + length)] = True
+    # node STATUS once a second, right after the GYRO packet in flight at that time
+    status_t = np.arange(1.0, duration_s, 1.0) + rng_r.uniform(0, 1.0)
+    status_t = status_t[status_t < t_ready[-1]]
+    after = np.searchsorted(t_ready, status_t, side="right") - 1
+    after = np.clip(after, 0, n_pkt - 1)
+    status_t = t_ready[after] + 1e-5
+    status_t_arr = t_arr[after] + air
+    status_lost = rng_r.random(len(status_t)) < radio.loss_prob
+    drift = radio.node_drift_ppm_sigma * rng_t.standard_normal()
+    offset_us = rng_t.uniform(0, 2**32)
+    battery = 4050.0 - 0.4 * status_t + rng_r.normal(0, 4.0, len(status_t))  # a slowly draining Li-ion cell
+    return WheelStream(
+        name=name,
+        node=side_index,
+        axle_axis=axle,
+        odr_hz=odr,
+        t_true=t_true,
+        gyro_rad_s=gyro,
+        accel_m_s2=accel,
+        gyro_true_rad_s=gyro_true if keep_components else None,
+        gyro_bias_rad_s=bias if keep_components else None,
+        pkt_first=pkt_first,
+        pkt_n=pkt_n,
+        pkt_t_arrival=t_arr,
+        pkt_lost=lost,
+        status_t=status_t,
+        status_after_pkt=after,
+        status_lost=status_lost,
+        status_t_arrival=status_t_arr,
+        clock_offset_us=offset_us,
+        clock_drift_ppm=drift,
+        battery_mv=battery,
+    )
+
+
+def _imu_table(wheels: tuple[WheelStream, WheelStream], seed: int, jitter_s: float, keep: bool) -> ImuTable:
+    """Received samples of both wheels, in packet arrival order, with jittered timestamps."""
+    idx_parts, wheel_parts, arr_parts = [], [], []
+    for ws in wheels:
+        keep_pkt = ~ws.pkt_lost
+        first, n = ws.pkt_first[keep_pkt], ws.pkt_n[keep_pkt]
+        # sample indices of the kept packets, packet by packet
+        rep = np.repeat(first, n) + (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n))
+        idx_parts.append(rep)
+        wheel_parts.append(np.full(len(rep), ws.node, dtype=np.uint8))
+        arr_parts.append(np.repeat(ws.pkt_t_arrival[keep_pkt], n))
+    wheel = np.concatenate(wheel_parts)
+    idx = np.concatenate(idx_parts)
+    arrival = np.concatenate(arr_parts)
+    order = np.lexsort((idx, wheel, arrival))  # by arrival; within a packet by sample
+    wheel, idx = wheel[order], idx[order]
+
+    def gather(attr: str) -> F64:
+        out = np.empty((len(idx), 3))
+        for ws in wheels:
+            sel = wheel == ws.node
+            out[sel] = getattr(ws, attr)[idx[sel]]
+        return out
+
+    t_true = np.empty(len(idx))
+    t = np.empty(len(idx))
+    rng = _rng(seed, "imu/jitter")
+    for ws in wheels:
+        sel = wheel == ws.node
+        tt = ws.t_true[idx[sel]]
+        t_true[sel] = tt
+        # Gaussian jitter, clipped to +-0.4 sample periods so that each wheel's own timestamps still increase
+        # (by at least 0.2 periods, far above the 1 us resolution of imu.csv)
+        bound = 0.4 / ws.odr_hz
+        t[sel] = tt + np.clip(jitter_s * rng.standard_normal(len(tt)), -bound, bound)
+    return ImuTable(
+        t=t,
+        t_true=t_true,
+        wheel=wheel,
+        gyro_rad_s=gather("gyro_rad_s"),
+        accel_m_s2=gather("accel_m_s2"),
+        gyro_true_rad_s=gather("gyro_true_rad_s") if keep else None,
+        gyro_bias_rad_s=gather("gyro_bias_rad_s") if keep else None,
+    )
+
+
+def _episodes(rng: np.random.Generator, n: int, expected: float, length: tuple[int, int]) -> npt.NDArray[np.bool_]:
+    """At least one episode (``expected`` on average, Poisson) of ``length`` samples, placed at random."""
+    mask = np.zeros(n, dtype=bool)
+    if n == 0:
+        return mask
+    count = max(1, int(rng.poisson(expected)))
+    for start in rng.integers(0, n, count):
+        mask[start : start + int(rng.integers(length[0], length[1] + 1))] = True
+    return mask
+
+
+def simulate(
+    scenario: str | Scenario,
+    seed: int = 0,
+    rate_hz: float = 1660.0,
+    duration_scale: float = 1.0,
+    keep_components: bool = True,
+) -> Drive:
+    """Simulate a drive. ``rate_hz`` is the gyro output data rate per wheel (1660 Hz as the paper; 208 or 104 for
+    quick tests); ``duration_scale`` scales straights and standstills; ``keep_components`` keeps the noise-free
+    gyro and the bias per sample (for tests; costs memory)."""
+    sc = get_scenario(scenario) if isinstance(scenario, str) else scenario
+    if duration_scale != 1.0:
+        sc = scaled(sc, duration_scale)
+    if not rate_hz > 0:
+        raise ValueError("rate_hz must be positive")
+    veh = sc.vehicle
+    path, stops = build_path(sc.segments, veh.clothoid_m)
+    motion = build_motion(path, stops, veh)
+    kin = Kinematics(path, motion, veh.track_width_m)
+    duration = motion.duration_s
+
+    import pyproj
+
+    lat0, lon0 = sc.origin_lat_lon
+    epsg, zone = utm_epsg_for(lat0, lon0)
+    to_utm = pyproj.Transformer.from_crs("EPSG:4326", f"EPSG:{epsg}", always_xy=True)
+    e0, n0 = to_utm.transform(lon0, lat0)
+    cy, sy = math.cos(sc.yaw0_enu), math.sin(sc.yaw0_enu)
+
+    def to_world(k: dict[str, F64]) -> tuple[F64, F64, F64]:
+        x = e0 + cy * k["x"] - sy * k["y"]
+        y = n0 + sy * k["x"] + cy * k["y"]
+        return x, y, sc.yaw0_enu + k["psi"]
+
+    # meridian convergence: grid azimuth of true north (true ENU yaw = grid ENU yaw + gamma)
+    e1, n1 = to_utm.transform(lon0, lat0 + 1e-3)
+    gamma = math.atan2(e1 - e0, n1 - n0)
+
+    wheels = (
+        _simulate_wheel(sc, kin, 0, seed, rate_hz, duration, keep_components),
+        _simulate_wheel(sc, kin, 1, seed, rate_hz, duration, keep_components),
+    )
+    imu = _imu_table(wheels, seed, sc.radio.timestamp_jitter_s, keep_components)
+
+    # ---- truth at 100 Hz
+    truth_t = np.arange(0.0, duration + 1e-9, 0.01)
+    kt = kin.at(truth_t)
+    tx, ty, tyaw = to_world(kt)
+    v_left = kin.wheel(kt, -1)["v"]
+    v_right = kin.wheel(kt, 1)["v"]
+
+    # ---- GPS
+    gm = sc.gps
+    rng_g = _rng(seed, "gps")
+    gps_t = np.arange(0.0, duration + 1e-9, 1.0 / gm.rate_hz)
+    ng = len(gps_t)
+    kg = kin.at(gps_t)
+    gx, gy, _ = to_world(kg)
+    err = gm.white_m * rng_g.standard_normal((ng, 2)) + gauss_markov(rng_g, gps_t, gm.wander_m, gm.wander_tau_s, 2)
+    outlier = _episodes(rng_g, ng, gm.outlier_prob * ng, gm.outlier_len)
+    mag = rng_g.uniform(*gm.outlier_m, ng)
+    ang = rng_g.uniform(0, 2 * math.pi, ng)
+    err[outlier] += np.stack([mag * np.cos(ang), mag * np.sin(ang)], axis=1)[outlier]
+    # outages (fix 0), a few fixes long; not on top of the first second so the drive starts with a fix
+    outage_len = (max(1, int(gm.outage_s[0] * gm.rate_hz)), max(1, int(gm.outage_s[1] * gm.rate_hz)))
+    no_fix = _episodes(rng_g, ng, gm.outage_rate_hz * duration, outage_len)
+    no_fix[: int(gm.rate_hz)] = False
+    outlier &= ~no_fix
+    to_ll = pyproj.Transformer.from_crs(f"EPSG:{epsg}", "EPSG:4326", always_xy=True)
+    lon, lat = to_ll.transform(gx + err[:, 0], gy + err[:, 1])
+    lat = np.where(no_fix, np.nan, lat)
+    lon = np.where(no_fix, np.nan, lon)
+    hdop = gauss_markov(rng_g, gps_t, 0.25 * (gm.hdop[1] - gm.hdop[0]), 120.0)[:, 0] + 0.5 * sum(gm.hdop)
+    hdop = np.clip(hdop, gm.hdop[0], gm.hdop[1])
+    # HDOP rises around outages (fewer satellites)
+    near = np.convolve(no_fix.astype(float), np.ones(11), mode="same") > 0
+    hdop = np.where(near, hdop * 2.0, hdop)
+    num_sv = np.clip(np.rint(12.0 - 3.0 * hdop + rng_g.normal(0, 0.7, ng)), 4, 14).astype(np.int64)
+    num_sv[no_fix] = 0
+    alt = gm.alt_m + gauss_markov(rng_g, gps_t, 2.5, 30.0)[:, 0] + 1.0 * rng_g.standard_normal(ng)
+    alt = np.where(no_fix, np.nan, alt)
+    fix = np.where(no_fix, 0, 1).astype(np.int64)
+    gps_speed = np.abs(kg["v"]) + 0.05 * rng_g.standard_normal(ng)
+    gps_course = np.degrees(np.pi / 2 - (sc.yaw0_enu + kg["psi"] + gamma)) % 360.0
+
+    # ---- compass / INS yaw
+    hm = sc.heading
+    rng_h = _rng(seed, "heading")
+    heading_t = np.arange(0.0, duration + 1e-9, 1.0 / hm.rate_hz)
+    kh = kin.at(heading_t)
+    _, _, yaw_grid = to_world(kh)
+    yaw_meas = (
+        yaw_grid
+        + gamma
+        + hm.offset_deg * DEG
+        + gauss_markov(rng_h, heading_t, hm.wander_deg * DEG, hm.wander_tau_s)[:, 0]
+        + hm.white_deg * DEG * rng_h.standard_normal(len(heading_t))
+    )
+
+    vehicle = VehicleConfig(
+        name=veh.name,
+        track_width_m=veh.track_width_m,
+        left=WheelConfig(radius_m=veh.radius_m, axle_axis=veh.axle_axis[0], node=0),
+        right=WheelConfig(radius_m=veh.radius_m, axle_axis=veh.axle_axis[1], node=1),
+    )
+    rng_rx = _rng(seed, "receiver")
+    noise = gyro_noise_numbers(sc.gyro.preset, rate_hz)
+    meta = {
+        "scenario": sc.name,
+        "description": sc.description,
+        "seed": int(seed),
+        "rate_hz": float(rate_hz),
+        "duration_scale": float(duration_scale),
+        "duration_s": float(duration),
+        "path_length_m": float(path.length_m),
+        "utm_epsg": epsg,
+        "utm_zone": zone,
+        "origin_lat_lon": list(sc.origin_lat_lon),
+        "meridian_convergence_deg": math.degrees(gamma),
+        "epoch_utc": DRIVE_EPOCH_UTC.isoformat(),
+        "gyro_noise": dataclasses.asdict(noise),
+        "models": {
+            "vehicle": dataclasses.asdict(veh),
+            "gyro": dataclasses.asdict(sc.gyro),
+            "accel": dataclasses.asdict(sc.accel),
+            "vibration": dataclasses.asdict(sc.vibration),
+            "radio": dataclasses.asdict(sc.radio),
+            "gps": dataclasses.asdict(sc.gps),
+            "heading": dataclasses.asdict(sc.heading),
+        },
+        "wheels": {
+            ws.name: {
+                "odr_hz": ws.odr_hz,
+                "samples": len(ws.t_true),
+                "packets": len(ws.pkt_first),
+                "packets_lost": int(ws.pkt_lost.sum()),
+                "clock_drift_ppm": ws.clock_drift_ppm,
+                "turn_on_bias_rad_s": (ws.gyro_bias_rad_s[0].tolist() if ws.gyro_bias_rad_s is not None else None),
+            }
+            for ws in wheels
+        },
+        "gps": {"fixes": int(ng), "no_fix": int(no_fix.sum()), "outliers": int(outlier.sum())},
+    }
+    return Drive(
+        scenario=sc.name,
+        seed=int(seed),
+        rate_hz=float(rate_hz),
+        vehicle=vehicle,
+        utm_epsg=epsg,
+        utm_zone=zone,
+        origin_lat_lon=sc.origin_lat_lon,
+        epoch_utc=DRIVE_EPOCH_UTC,
+        duration_s=float(duration),
+        wheels=wheels,
+        imu=imu,
+        gps_t=gps_t,
+        gps_lat=np.asarray(lat),
+        gps_lon=np.asarray(lon),
+        gps_alt=alt,
+        gps_fix=fix,
+        gps_hdop=hdop,
+        gps_num_sv=num_sv,
+        gps_outlier=outlier,
+        gps_err_east_m=err[:, 0],
+        gps_err_north_m=err[:, 1],
+        gps_speed_m_s=gps_speed,
+        gps_course_deg=gps_course,
+        heading_t=heading_t,
+        heading_yaw_enu=_wrap(yaw_meas),
+        truth_t=truth_t,
+        truth_x=tx,
+        truth_y=ty,
+        truth_yaw=_wrap(tyaw),
+        truth_v_left=v_left,
+        truth_v_right=v_right,
+        meta=meta,
+        receiver_clock_offset_us=float(rng_rx.uniform(5e6, 120e6)),  # the receiver booted 5..120 s earlier
+        receiver_clock_drift_ppm=float(sc.radio.node_drift_ppm_sigma * rng_rx.standard_normal()),
+    )
+
+
+# ============================================================================================== writing
+
+
+def _write_rows(path: Path, header: str, fmt: str, columns: list[F64]) -> None:
+    rows = np.column_stack(columns).tolist() if columns and len(columns[0]) else []
+    with path.open("w") as fh:
+        fh.write(header + "\n")
+        fh.write("".join([fmt % tuple(r) for r in rows]))
+
+
+def write_drive(drive: Drive, out_dir: str | Path) -> Path:
+    """Write the drive in the interchange layout (imu.csv, gps.csv, heading.csv, vehicle.toml) plus truth.csv and
+    truth.json (settings and counts). Returns the folder."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    imu = drive.imu
+    fmts = tuple(f"%.6f,{w},%.6f,%.6f,%.6f,%.5f,%.5f,%.5f\n" for w in WHEELS)
+    with (out / "imu.csv").open("w") as fh:
+        fh.write("t,wheel,gx,gy,gz,ax,ay,az\n")
+        chunk = 100_000  # rows formatted per block: bounded memory for hour-long drives
+        for i in range(0, len(imu.t), chunk):
+            sl = slice(i, i + chunk)
+            rows = np.column_stack([imu.t[sl], imu.gyro_rad_s[sl], imu.accel_m_s2[sl]]).tolist()
+            fh.write("".join([fmts[w] % tuple(r) for w, r in zip(imu.wheel[sl].tolist(), rows)]))
+
+    with (out / "gps.csv").open("w") as fh:
+        fh.write("t,lat,lon,alt,fix,hdop\n")
+        lines = []
+        for t, la, lo, al, fx, hd in zip(
+            drive.gps_t.tolist(),
+            drive.gps_lat.tolist(),
+            drive.gps_lon.tolist(),
+            drive.gps_alt.tolist(),
+            drive.gps_fix.tolist(),
+            drive.gps_hdop.tolist(),
+        ):
+            if fx:
+                lines.append(f"{t:.3f},{la:.9f},{lo:.9f},{al:.2f},{fx},{hd:.1f}\n")
+            else:
+                # no fix: loggers write 0,0 (Null Island) and HDOP 99.99; the row must be ignored
+                lines.append(f"{t:.3f},0.000000000,0.000000000,0.00,0,99.99\n")
+        fh.write("".join(lines))
+    _write_rows(out / "heading.csv", "t,yaw", "%.3f,%.6f\n", [drive.heading_t, drive.heading_yaw_enu])
+    _write_rows(
+        out / "truth.csv",
+        "t,x,y,yaw,v_left,v_right",
+        "%.2f,%.4f,%.4f,%.6f,%.5f,%.5f\n",
+        [drive.truth_t, drive.truth_x, drive.truth_y, drive.truth_yaw, drive.truth_v_left, drive.truth_v_right],
+    )
+    v = drive.vehicle
+    (out / "vehicle.toml").write_text(
+        f"# simulated {drive.scenario} (seed {drive.seed}): {drive.meta.get('description', '')}\n"
+        "[vehicle]\n"
+        f'name = "{v.name}"\n'
+        f"track_width_m = {v.track_width_m}\n\n"
+        "[wheels.left]\n"
+        f"radius_m = {v.left.radius_m}\n"
+        f'axle_axis = "{v.left.axle_axis}"\n'
+        f"node = {v.left.node}\n\n"
+        "[wheels.right]\n"
+        f"radius_m = {v.right.radius_m}\n"
+        f'axle_axis = "{v.right.axle_axis}"\n'
+        f"node = {v.right.node}\n"
+    )
+    (out / "truth.json").write_text(json.dumps(drive.meta, indent=2) + "\n")
+    return out
+
+
+# ============================================================================================== CLI
+
+
+def add_simulate_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``inertial-gateway simulate``."""
+    parser.add_argument("--scenario", default="husky-loop", choices=sorted(SCENARIOS), help="built-in scenario")
+    parser.add_argument("--out", help="write the drive (interchange layout with truth) into this folder")
+    parser.add_argument("--seed", type=int, default=0, help="seed of every random source (default 0)")
+    parser.add_argument("--rate-hz", type=float, default=1660.0, help="gyro rate per wheel (default 1660)")
+    parser.add_argument("--duration-scale", type=float, default=1.0, help="scale straights and standstills")
+    parser.add_argument("--serial", action="store_true", help="play the drive in real time into pseudo-terminals")
+    parser.add_argument("--ports-file", help="--serial: write the pty paths (JSON) here")
+    parser.add_argument("--gps-format", choices=("nmea", "vectornav"), default="nmea", help="--serial: GPS port format")
+    parser.add_argument("--duration", type=float, default=None, help="--serial: stop after this many seconds")
+    parser.add_argument(
+        "--wait-reader-s",
+        type=float,
+        default=10.0,
+        help="--serial: wait up to this long for both ports to be opened before playing (0: no wait)",
+    )
+    parser.add_argument("--start-s", type=float, default=0.0, help="--serial: start playing at this drive time")
+
+
+def main_simulate(args: argparse.Namespace) -> int:
+    """``inertial-gateway simulate``: write a drive, or play it into pseudo-terminals (``--serial``)."""
+    if not args.serial and not args.out:
+        print("simulate: give --out DRIVE (or --serial)")
+        return 2
+    if args.serial and round(args.rate_hz) not in ODR_TABLE_HZ:
+        print(f"simulate: --serial needs a gyro rate of the protocol's ODR table {ODR_TABLE_HZ}, got {args.rate_hz}")
+        return 2
+    t0 = time.perf_counter()
+    drive = simulate(
+        args.scenario, seed=args.seed, rate_hz=args.rate_hz, duration_scale=args.duration_scale, keep_components=False
+    )
+    t1 = time.perf_counter()
+    print(
+        f"simulated {drive.scenario} (seed {drive.seed}): {drive.duration_s:.1f} s, "
+        f"{drive.meta['path_length_m']:.0f} m, {len(drive.imu.t)} IMU samples, {len(drive.gps_t)} GPS epochs "
+        f"in {t1 - t0:.1f} s",
+        flush=True,
+    )
+    if args.out:
+        write_drive(drive, args.out)
+        print(f"wrote {args.out} in {time.perf_counter() - t1:.1f} s", flush=True)
+    if args.serial:
+        from inertial_gateway import serialsim
+
+        return serialsim.play_drive(
+            drive,
+            ports_file=args.ports_file,
+            gps_format=args.gps_format,
+            duration_s=args.duration,
+            wait_reader_s=args.wait_reader_s,
+            start_s=args.start_s,
+        )
+    return 0
