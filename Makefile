@@ -8,7 +8,7 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 DURATION ?= 60
-APT_PACKAGES := gcc-avr avr-libc binutils-avr simavr
+APT_PACKAGES := gcc-avr avr-libc binutils-avr simavr libsimavr-dev
 export CARGO_TERM_COLOR := never
 
 .PHONY: all deps venv develop test test-rust test-python test-firmware lint clippy firmware demo bench fuzz clean

@@ -1,0 +1,25 @@
+/* Minimal assertion helpers for the host tests: print the failing expression and exit non-zero. */
+#ifndef IG_TESTUTIL_H
+#define IG_TESTUTIL_H
+#include <stdio.h>
+#include <stdlib.h>
+
+#define CHECK(cond)                                                                                          \
+    do {                                                                                                     \
+        if (!(cond)) {                                                                                       \
+            fprintf(stderr, "%s:%d: CHECK failed: %s\n", __FILE__, __LINE__, #cond);                         \
+            exit(1);                                                                                         \
+        }                                                                                                    \
+    } while (0)
+
+#define CHECK_EQ(a, b)                                                                                       \
+    do {                                                                                                     \
+        long long a_ = (long long)(a), b_ = (long long)(b);                                                  \
+        if (a_ != b_) {                                                                                      \
+            fprintf(stderr, "%s:%d: CHECK_EQ failed: %s = %lld, %s = %lld\n", __FILE__, __LINE__, #a, a_, #b, \
+                    b_);                                                                                     \
+            exit(1);                                                                                         \
+        }                                                                                                    \
+    } while (0)
+
+#endif
