@@ -87,7 +87,7 @@ class FilterConfig:
     bias_instability_dps: float | None = None
     rate_random_walk_dps_per_s_rthz: float | None = None
     q_omega: float | None = None  # process noise of omega per step, (rad/s)^2; None = library default
-    rls_forgetting: float = 0.999
+    rls_forgetting: float = 0.99  # per sample at 1660 Hz (60 ms memory); the pipeline keeps the memory at other rates
     output_rate_hz: float = 100.0
     standstill_window_s: float = 1.0
     standstill_threshold_rad_s: float = 0.05
@@ -111,6 +111,11 @@ class ZenohConfig:
     connect: tuple[str, ...] = ()
     multicast_scouting: bool = True
     config_file: str = ""  # a Zenoh JSON5 config file; the keys above override it when set
+    drop_wait_us: int = 200  # Zenoh waits this long on a full queue before dropping (Zenoh's default: 1000)
+    express: bool = False  # send each message at once instead of batching (lower latency, more packets)
+    pose_rate_hz: float = 20.0  # fused pose propagated with odometry between GPS fixes, published at this rate
+    publish_batch_s: float = 0.0  # 0: publish each output once complete; >0: in batches this far apart (less CPU)
+    diagnostics_period_s: float = 1.0
 
     def key_prefix(self, vehicle_name: str) -> str:
         return self.prefix or f"vehicle/{vehicle_name}"
@@ -179,7 +184,13 @@ _CHECKS: dict[str, dict[str, Check]] = {
         "timeout_s": _positive,
         "reconnect_max_s": _positive,
     },
-    "zenoh": {"mode": _one_of("peer", "client", "router")},
+    "zenoh": {
+        "mode": _one_of("peer", "client", "router"),
+        "drop_wait_us": _in_range(0, 1_000_000),
+        "pose_rate_hz": _in_range(0.1, 1000),
+        "publish_batch_s": _in_range(0.0, 1.0),
+        "diagnostics_period_s": _in_range(0.05, 60),
+    },
     "fusion": {
         "mode": _one_of("online", "paper"),
         "odom_noise_frac": _positive,

@@ -381,11 +381,16 @@ def _play(tmp_path: Path, seed: int, extra: list[str], read_s: float) -> tuple[b
         ports = _wait_for(ports_file, "t0_host", proc)
         wheel_bytes, gps_bytes = bytearray(), bytearray()
         end = time.monotonic() + read_s
-        while time.monotonic() < end:
-            wheel_bytes += wheels.read(65536)
-            gps_bytes += gps.read(4096)
-        wheels.close()
-        gps.close()
+        try:
+            while time.monotonic() < end:
+                wheel_bytes += wheels.read(65536)
+                gps_bytes += gps.read(4096)
+        except serial.SerialException:
+            # the player closed its end: it finished its --duration (slow start on a loaded machine); keep what came
+            pass
+        finally:
+            wheels.close()
+            gps.close()
         output, _ = proc.communicate(timeout=20)
         assert proc.returncode == 0, output
     finally:

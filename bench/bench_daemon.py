@@ -1,0 +1,288 @@
+"""Daemon end to end: latency from a frame's last byte written to the pty to the Zenoh sample received by a
+subscriber process, and the daemon's CPU use at full rates (2 wheels x 1660 Hz, 4 samples per packet, GPS 5 Hz).
+
+Set-up (all real, all on this machine): a writer process (tests/python/test_daemon_feed.py) writes the receiver
+frames of two wheel nodes (speedcore.FrameEncoder) and NMEA into pseudo-terminals in real time, logging the host
+time just before and just after each frame's os.write; the daemon (``python -m inertial_gateway.daemon``, the
+real pipeline, fusion and recording) reads them with pyserial and publishes over Zenoh on 127.0.0.1; a subscriber
+process (Zenoh client) stamps every sample with time.time() on arrival.
+
+Latency of a speed message: its payload's ``t_host`` is the arrival time of the serial chunk that produced it; the
+last frame written (write started) before that arrival is the frame that completed the chunk, and the latency is
+the subscriber's receive time minus the end of that frame's write. Both clocks are the same host CLOCK_REALTIME.
+
+Beside it, the daemon with ``[zenoh] publish_batch_s = 0.01`` (outputs published in 10 ms batches: fewer
+pipeline calls, up to 10 ms more latency), and the alternative floor: a bare relay process (pyserial read -> Zenoh put of the raw chunk, no decoding
+or estimation) measured the same way, showing what the pty, pyserial, Python and Zenoh cost by themselves.
+
+CPU: user + system time of the daemon process (all its threads) over the measurement window, in percent of one
+core. Targets: p99 latency under 2 ms, CPU under 10 %.
+"""
+
+from __future__ import annotations
+
+import argparse
+import bisect
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import psutil
+
+ROOT = Path(__file__).resolve().parents[1]
+FEED = ROOT / "tests" / "python" / "test_daemon_feed.py"
+OUTPUT_RATE_HZ = 100.0  # [filter] output_rate_hz (default)
+
+RELAY = r"""
+import json, sys, time, serial, zenoh
+port, ep = sys.argv[1], sys.argv[2]
+conf = zenoh.Config()
+conf.insert_json5("mode", '"peer"')
+conf.insert_json5("listen/endpoints", json.dumps([ep]))
+conf.insert_json5("scouting/multicast/enabled", "false")
+s = zenoh.open(conf)
+pub = s.declare_publisher("vehicle/bench/wheels/left/speed", encoding=zenoh.Encoding.APPLICATION_JSON,
+                          congestion_control=zenoh.CongestionControl.DROP)
+while True:
+    try:
+        ser = serial.Serial(port, 1000000, timeout=0.01)
+        break
+    except serial.SerialException:
+        time.sleep(0.05)
+while True:
+    d = ser.read(1)
+    if not d:
+        continue
+    n = ser.in_waiting
+    if n:
+        d += ser.read(n)
+    t = time.time()
+    pub.put(json.dumps({"t_host": t, "n": len(d)}))
+"""
+
+
+def free_port() -> int:
+    while True:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = int(s.getsockname()[1])
+        if port != 7447:
+            return port
+
+
+def wait_listening(port: int, proc: subprocess.Popen[Any], timeout: float = 30.0) -> None:
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if proc.poll() is not None:
+            raise RuntimeError("process exited at start")
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.05)
+    raise RuntimeError("not listening")
+
+
+def _config(tmp: Path, port: int, wheels: Path, gps: Path, record: bool, express: bool, batch_s: float) -> Path:
+    cfg = tmp / "gateway.toml"
+    cfg.write_text(
+        f"""
+[vehicle]
+name = "bench"
+[serial.wheels]
+port = "{wheels}"
+[serial.gps]
+port = "{gps}"
+baud = 115200
+[zenoh]
+listen = ["tcp/127.0.0.1:{port}"]
+multicast_scouting = false
+express = {"true" if express else "false"}
+publish_batch_s = {batch_s}
+[record]
+enabled = {"true" if record else "false"}
+dir = "{tmp / "rec"}"
+[logging]
+level = "warning"
+"""
+    )
+    return cfg
+
+
+def _latencies(
+    frames_log: Path, sub_out: Path, keys: tuple[str, ...], t_from: float, t_to: float
+) -> tuple[np.ndarray, ...]:
+    """Per speed message received in [t_from, t_to): (frame -> subscriber, interval end -> subscriber) in s."""
+    frames = [json.loads(line) for line in frames_log.read_text().splitlines() if line.startswith("[")]
+    frames.sort()
+    t_start = np.array([f[0] for f in frames])
+    t_end = np.array([f[1] for f in frames])
+    lat, age = [], []
+    for line in sub_out.read_text().splitlines():
+        try:
+            s = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if s.get("k") not in keys or not t_from <= s["tr"] < t_to:
+            continue
+        p = json.loads(s["p"])
+        i = bisect.bisect_right(t_start, p["t_host"]) - 1
+        if i >= 0:
+            lat.append(s["tr"] - t_end[i])
+        if "t" in p and "speed_m_s" in p:
+            age.append(s["tr"] - (p["t"] + 0.5 / OUTPUT_RATE_HZ))
+    return np.array(lat), np.array(age)
+
+
+def run_once(args: argparse.Namespace, relay: bool, batch_s: float = 0.0) -> dict[str, Any]:
+    env = {**os.environ, "RUST_LOG": "error"}
+    with tempfile.TemporaryDirectory(prefix="bench-daemon-") as tmp_s:
+        tmp = Path(tmp_s)
+        port = free_port()
+        wheels, gps = tmp / "ttyWHEELS", tmp / "ttyGPS"
+        frames_log, sub_out = tmp / "frames.jsonl", tmp / "sub.jsonl"
+        started: list[subprocess.Popen[Any]] = []
+        try:
+            feeder = subprocess.Popen(
+                [
+                    sys.executable,
+                    str(FEED),
+                    "writer",
+                    "--wheels-link",
+                    str(wheels),
+                    "--gps-link",
+                    str(gps),
+                    "--still",
+                    "2.0",
+                    "--duration",
+                    str(args.warmup + args.duration + 30),
+                    "--log",
+                    str(frames_log),
+                ],
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                text=True,
+            )
+            started.append(feeder)
+            assert feeder.stdout is not None
+            json.loads(feeder.stdout.readline())
+            if relay:
+                target = subprocess.Popen([sys.executable, "-c", RELAY, str(wheels), f"tcp/127.0.0.1:{port}"], env=env)
+                prefix, keys = "vehicle/bench", ("wheels/left/speed",)
+            else:
+                cfg = _config(tmp, port, wheels, gps, args.record, args.express, batch_s)
+                target = subprocess.Popen(
+                    [sys.executable, "-m", "inertial_gateway.daemon", "--config", str(cfg)],
+                    env=env,
+                    stderr=open(tmp / "daemon.err", "w"),  # noqa: SIM115
+                )
+                prefix, keys = "vehicle/bench", ("wheels/left/speed", "wheels/right/speed")
+            started.append(target)
+            wait_listening(port, target)
+            sub = subprocess.Popen(
+                [
+                    sys.executable,
+                    str(FEED),
+                    "subscriber",
+                    "--connect",
+                    f"tcp/127.0.0.1:{port}",
+                    "--prefix",
+                    prefix,
+                    "--out",
+                    str(sub_out),
+                ],
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                text=True,
+                env=env,
+            )
+            started.append(sub)
+            assert sub.stdout is not None
+            json.loads(sub.stdout.readline())
+            time.sleep(args.warmup)
+            ps = psutil.Process(target.pid)
+            c0, w0 = ps.cpu_times(), time.monotonic()
+            t_window = time.time()
+            time.sleep(args.duration)
+            c1, w1 = ps.cpu_times(), time.monotonic()
+            cpu = 100.0 * ((c1.user + c1.system) - (c0.user + c0.system)) / (w1 - w0)
+            rss = ps.memory_info().rss / 1e6
+            assert sub.stdin is not None
+            sub.stdin.write("stop\n")
+            sub.stdin.flush()
+            sub.wait(timeout=10)
+            assert feeder.stdin is not None
+            feeder.stdin.write("stop\n")  # the writer closes (flushes) its frame log on exit
+            feeder.stdin.flush()
+            feeder.wait(timeout=10)
+            t_stop = time.time()
+            lat, age = _latencies(frames_log, sub_out, keys, t_window, t_stop)
+            n_window = 0
+            for line in sub_out.read_text().splitlines():
+                if '"k": "wheels/left/speed"' in line:
+                    try:
+                        n_window += json.loads(line)["tr"] >= t_window
+                    except json.JSONDecodeError:
+                        pass
+            return {"lat": lat, "age": age, "cpu": cpu, "rss_mb": rss, "rate_left": n_window / args.duration}
+        finally:
+            for p in reversed(started):
+                if p.poll() is None:
+                    p.kill()
+                p.wait(timeout=10)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=20.0, help="measurement window, s")
+    ap.add_argument("--warmup", type=float, default=6.0, help="before measuring (bias initialisation), s")
+    ap.add_argument("--no-record", dest="record", action="store_false", help="daemon without MCAP recording")
+    ap.add_argument("--express", action="store_true", help="Zenoh express publishers (no batching)")
+    ap.add_argument("--skip-relay", action="store_true", help="do not measure the bare relay floor")
+    ap.add_argument("--skip-batch", action="store_true", help="do not measure [zenoh] publish_batch_s = 0.01")
+    args, _ = ap.parse_known_args()
+    rows = []
+    results = {"daemon": run_once(args, relay=False)}
+    if not args.skip_batch:
+        results["daemon, batch 10 ms"] = run_once(args, relay=False, batch_s=0.01)
+    if not args.skip_relay:
+        results["bare relay (floor)"] = run_once(args, relay=True)
+    load = os.getloadavg()
+    print(
+        f"2 wheels x 1660 Hz (830 frames/s) + GPS 5 Hz, {args.duration:.0f} s window, recording "
+        f"{'on' if args.record else 'off'}, express {'on' if args.express else 'off'}; load average "
+        f"{load[0]:.2f} on {os.cpu_count()} cores (other work on the machine shows in the tails)"
+    )
+    print("latency: frame = last byte of the frame that completed the chunk -> subscriber (the issue's measure);")
+    print("         age = end of the output's averaging interval -> subscriber (includes 4-sample packet filling)")
+    print(
+        f"{'set-up':<22} {'msgs':>6} {'frame p50':>9} {'p99':>7} {'max':>7} {'age p50':>8} {'p99':>7}"
+        f" {'CPU %':>6} {'RSS MB':>6} {'left Hz':>7}"
+    )
+    for name, r in results.items():
+        lat, age = r["lat"] * 1e3, r["age"] * 1e3
+
+        def pct(a: np.ndarray, q: float) -> float:
+            return float(np.percentile(a, q)) if a.size else float("nan")
+
+        rows.append((name, pct(lat, 99), r["cpu"]))
+        print(
+            f"{name:<22} {lat.size:>6} {pct(lat, 50):>9.3f} {pct(lat, 99):>7.3f} {pct(lat, 100):>7.2f}"
+            f" {pct(age, 50):>8.3f} {pct(age, 99):>7.3f} {r['cpu']:>6.1f} {r['rss_mb']:>6.0f} {r['rate_left']:>7.1f}"
+        )
+    name, p99, cpu = rows[0]
+    print(
+        f"targets ({name}): p99 < 2 ms: {'met' if p99 < 2.0 else 'NOT met'} ({p99:.3f} ms); "
+        f"CPU < 10 % of one core: {'met' if cpu < 10.0 else 'NOT met'} ({cpu:.1f} %)"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1652 @@
+"""GTSAM fusion of wheel odometry, GPS and compass heading (paper section IV).
+
+The graph (eq. 15: the MAP estimate maximises the product of the factors):
+
+- ``X(k)``: `gtsam.Pose2` states in a local frame (UTM metres minus the first fix, for conditioning). Online, one
+  state per GPS fix; in paper mode, one state per odometry sample plus one inserted at each fix's timestamp
+  (Fig. 5: the odometry increment around the fix is split by linear interpolation of the DR poses).
+- `gtsam.BetweenFactorPose2` between successive states: the increment of the dead-reckoning poses of eq. 16
+  (``Pose2.between``). Online, the 100 Hz increments between two fixes are pre-integrated into one factor per fix
+  (increment composed, covariance propagated through the adjoints), so the graph grows at GPS rate.
+- `gtsam.PoseTranslationPrior2D` on the state at each accepted fix (position only), robust (Huber or Cauchy).
+- Compass: a `gtsam.CustomFactor` ``wrap(theta(X(k)) + b(B(j)) - z)`` on the rotation, ``B(j)`` a `gtsam.Rot2`
+  compass offset (misalignment, magnetic disturbance: about +43 deg on the real WID drive) at heading nodes (one
+  per ``heading_dt_s``; the compass samples since the previous node are averaged after removing the DR yaw change,
+  with wrapping), random-walking between nodes. The wheels carry the short term, the slowly varying offset
+  absorbs the compass's wander, and GPS motion makes the offset observable. Batch graphs chain the offsets with
+  BetweenFactorRot2; online, each new offset gets a prior from the previous one's estimate and marginal (the chain
+  marginalised as it goes), because a chain across updates makes iSAM2 re-eliminate the whole window.
+- Calibration (`calibrate`): a `gtsam.Vector3` ``C = (k_left, k_right, b)`` (radius scales, track width) in the
+  GPS-rate graph, each odometry factor a CustomFactor whose measured increment is the eq. 16 re-integration of
+  the wheel distances linearised in ``C``; started from a linear estimate from GPS course and displacement.
+
+Noise (the same model in every mode):
+
+- Odometry, per component of the increment between two fixes: ``odom_noise_frac`` (10 %, paper) of its absolute
+  value; plus, in quadrature, a random-walk floor so that a still vehicle is not infinitely certain:
+  ``odom_noise_floor_m`` in m/sqrt(s) on x and y, ``odom_noise_floor_rad`` in rad/sqrt(s) on yaw; plus a yaw
+  random walk with distance, ``odom_noise_yaw_rad_rtm`` rad/sqrt(m) (10 % of a yaw increment says nothing on a
+  straight road, where a 1 % radius difference turns DR by 0.4 deg/m). Paper mode splits each fix interval's
+  variance over its 100 Hz steps in proportion to their length, so that the chain of paper factors and the
+  pre-integrated online factor are the same Gaussian to first order.
+- GPS: ``gps_sigma_m`` (5 m, paper), or ``hdop * gps_uere_m`` when ``gps_uere_m > 0`` and the receiver reports
+  HDOP. Dropped and counted: ``fix_quality == 0``, ``hdop > max_hdop``, non-finite, out of order; online, a fix
+  farther than ``gate_sigma`` (Mahalanobis, prediction and fix covariances) from the prediction ("gate": its
+  state is still added); batch, re-gated on the residuals of a first robust solve.
+- Compass: ``heading_sigma_deg`` per heading node, Huber-robust; offset random walk ``heading_offset_rw_deg_rthz``.
+
+Online (`OnlineFusion`): GTSAM's `IncrementalFixedLagSmoother` (iSAM2 with marginalisation), lag ``lag_s`` (30 s):
+variables older than the lag are marginalised, so cost and memory per update stay bounded over a drive of any
+length. iSAM2 relinearises on rotation only (translation enters the factors linearly). The smoother starts once
+the vehicle has moved enough for its heading to be observable: a robust 2-D alignment of the buffered dead
+reckoning to the buffered fixes gives the initial yaw, whatever the compass says. Until then a provisional
+position-only filter is published (``sigma_yaw_rad = pi``). After ``gate_reset_s`` with every fix gated out the
+smoother restarts from the buffer (counted as "reinit").
+
+Batch Gauss-Newton (paper mode, calibration) is written out (`_gn`): GTSAM's GaussNewtonOptimizer is 20-50x slower
+per iteration as soon as the graph holds a Python CustomFactor.
+
+Proposed `FusionConfig` keys, read with getattr (defaults in `_DEFAULTS`): heading_dt_s,
+heading_offset_rw_deg_rthz, init_yaw_sigma_rad, init_buffer_s, gate_reset_s, max_extrapolation_s,
+odom_noise_yaw_rad_rtm, calib_odom_noise_frac, calib_odom_noise_yaw_rad_rtm, gps_wander_m.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import gtsam
+import numpy as np
+import numpy.typing as npt
+from gtsam.symbol_shorthand import B, C, X
+
+from .config import FusionConfig
+
+_DeadReckoning: Any
+try:  # the re-integration of eq. 16 for calibration; numpy fallback while speedcore lacks it
+    from .speedcore import DeadReckoning as _DeadReckoning
+except ImportError:  # pragma: no cover - depends on the build of the extension
+    _DeadReckoning = None
+
+F64 = npt.NDArray[np.float64]
+
+_TWO_PI = 2.0 * math.pi
+
+# Proposed FusionConfig keys (read with getattr, so that config.py can add them without a change here).
+_DEFAULTS: dict[str, float] = {
+    "heading_dt_s": 1.0,  # one compass factor (and offset variable) per this many seconds
+    "heading_offset_rw_deg_rthz": 0.2,  # random walk of the compass offset, deg/sqrt(s)
+    "init_yaw_sigma_rad": 0.05,  # start the smoother once the alignment gives yaw to this sigma
+    "init_buffer_s": 120.0,  # fixes kept for the (re-)initialisation alignment
+    "gate_reset_s": 10.0,  # after this long with every fix gated out, re-initialise (divergence)
+    "max_extrapolation_s": 1.0,  # odometry may lag a fix by this much (extrapolated at the last velocity)
+    # yaw random walk per sqrt(metre) driven: differential wheel noise, slip, and an uncalibrated difference of
+    # the two radii (1 % on one wheel turns DR by 0.4 deg/m: with 0.003 the smoother diverges, with 0.01 it
+    # follows GPS; on good odometry the difference is 2 % of RMSE)
+    "odom_noise_yaw_rad_rtm": 0.01,
+    # odometry noise in the calibration graph, where the systematic errors (scales, track) are variables
+    "calib_odom_noise_frac": 0.005,
+    "calib_odom_noise_yaw_rad_rtm": 0.001,
+    # slow GPS error (multipath, atmosphere) that the graph models as white: bounds the calibration's sigma
+    "gps_wander_m": 2.0,
+}
+
+_REJECT_REASONS = ("no_fix", "invalid", "hdop", "out_of_order", "no_odometry", "gate", "init_outlier")
+
+
+def _opt(cfg: FusionConfig, name: str) -> float:
+    return float(getattr(cfg, name, _DEFAULTS[name]))
+
+
+def _wrap(a: Any) -> Any:
+    """Wrap angles to [-pi, pi)."""
+    return (np.asarray(a) + math.pi) % _TWO_PI - math.pi
+
+
+def _wrapf(a: float) -> float:
+    return (a + math.pi) % _TWO_PI - math.pi
+
+
+@dataclass
+class FusedPose:
+    """A fused pose in UTM metres (easting x, northing y), ENU yaw, with 1-sigma uncertainties."""
+
+    t: float
+    x_m: float
+    y_m: float
+    yaw_enu: float
+    sigma_x_m: float
+    sigma_y_m: float
+    sigma_yaw_rad: float
+
+
+# ================================================================================================ odometry track
+
+
+class _OdomTrack:
+    """A buffer of dead-reckoning samples (the OdometryBatch columns) with interpolation.
+
+    The DR poses are kept continuous: when the given poses jump in a way the wheel distances do not explain (the
+    pipeline re-anchoring with ``set_origin`` mid-stream), the rest is re-based so that the step equals the eq. 16
+    increment of the wheel distances. Yaw is stored unwrapped.
+    """
+
+    def __init__(self, track_width_m: float, keep_s: float | None = 5.0) -> None:
+        self.track_width_m = track_width_m
+        self.keep_s = keep_s
+        self._chunks: list[tuple[F64, ...]] = []  # appended, not yet in the buffer
+        # columns t, x, y, yaw, s_left, s_right, v, w in a growable buffer: rows [lo, hi) are live
+        self._buf = np.zeros((8, 1024))
+        self._lo = 0
+        self._hi = 0
+        self._last: tuple[float, ...] | None = None  # t, x, y, yaw_unwrapped, sl, sr of the newest sample
+        self._corr = (0.0, 0.0, 0.0)  # re-basing transform applied to the given poses
+        self.rebases = 0
+        self.dropped = 0
+        self._turns = 0  # wrap count of the newest sample's yaw
+        self._last_yaw_c = 0.0  # its re-based, not unwrapped yaw
+
+    def __len__(self) -> int:
+        return self._hi - self._lo + sum(len(c[0]) for c in self._chunks)
+
+    # views of the live samples (valid until the next append)
+    t = property(lambda self: self._buf[0, self._lo:self._hi])
+    x = property(lambda self: self._buf[1, self._lo:self._hi])
+    y = property(lambda self: self._buf[2, self._lo:self._hi])
+    yaw = property(lambda self: self._buf[3, self._lo:self._hi])
+    sl = property(lambda self: self._buf[4, self._lo:self._hi])
+    sr = property(lambda self: self._buf[5, self._lo:self._hi])
+    v = property(lambda self: self._buf[6, self._lo:self._hi])
+    w = property(lambda self: self._buf[7, self._lo:self._hi])
+
+    @property
+    def t_last(self) -> float | None:
+        return None if self._last is None else self._last[0]
+
+    def append(self, batch: Any) -> None:
+        t = np.asarray(batch.t, dtype=np.float64)
+        if len(t) == 0:
+            return
+        x = np.asarray(batch.x_m, dtype=np.float64)
+        y = np.asarray(batch.y_m, dtype=np.float64)
+        yaw = np.asarray(batch.yaw_enu, dtype=np.float64)
+        sl = np.asarray(batch.s_left_m, dtype=np.float64)
+        sr = np.asarray(batch.s_right_m, dtype=np.float64)
+        v = np.asarray(batch.v_m_s, dtype=np.float64)
+        w = np.asarray(batch.yaw_rate_rad_s, dtype=np.float64)
+        # drop samples not newer than what we have (a repeated or out-of-order chunk)
+        t_prev = -math.inf if self._last is None else self._last[0]
+        keep = np.ones(len(t), dtype=bool)
+        keep[0] = t[0] > t_prev
+        if len(t) > 1:
+            keep[1:] = np.diff(np.maximum.accumulate(t)) > 0
+        keep &= np.isfinite(t) & np.isfinite(x) & np.isfinite(y) & np.isfinite(yaw)
+        if not keep.all():
+            self.dropped += int((~keep).sum())
+            t, x, y, yaw, sl, sr, v, w = (a[keep] for a in (t, x, y, yaw, sl, sr, v, w))
+            if len(t) == 0:
+                return
+        x, y, yaw = self._continuous(x, y, yaw, sl, sr)
+        self._chunks.append((t, x, y, yaw, sl, sr, v, w))
+        self._last = (float(t[-1]), float(x[-1]), float(y[-1]), float(yaw[-1]), float(sl[-1]), float(sr[-1]))
+
+    def _continuous(self, x: F64, y: F64, yaw: F64, sl: F64, sr: F64) -> tuple[F64, F64, F64]:
+        """Apply the re-basing transform, detect unexplained jumps, unwrap yaw.
+
+        Every output sample is a function of its raw sample, the transform in force and integer wrap counts, so
+        the result does not depend on how the stream is chunked.
+        """
+        cx, cy, cyaw = _apply(self._corr, x, y, yaw)
+        if self._last is not None:
+            _, lx, ly, lyaw, lsl, lsr = self._last
+            dsl = np.diff(np.concatenate(([lsl], sl)))
+            dsr = np.diff(np.concatenate(([lsr], sr)))
+            ds = 0.5 * (dsl + dsr)  # eq. 16
+            dth = (dsr - dsl) / self.track_width_m
+            dpos = np.hypot(np.diff(np.concatenate(([lx], cx))), np.diff(np.concatenate(([ly], cy))))
+            dyaw = _wrap(np.diff(np.concatenate(([lyaw], cyaw))))
+            jump = (np.abs(dpos - np.abs(ds)) > 0.5 + 0.5 * np.abs(ds)) | (
+                np.abs(_wrap(dyaw - dth)) > 0.2 + 0.5 * np.abs(dth))
+            for j in np.flatnonzero(jump):
+                # re-base so that this sample is the previous one composed with the eq. 16 step
+                bx, by, byaw = (lx, ly, lyaw) if j == 0 else (float(cx[j - 1]), float(cy[j - 1]), float(cyaw[j - 1]))
+                h = byaw + 0.5 * dth[j]
+                want = (bx + ds[j] * math.cos(h), by + ds[j] * math.sin(h), byaw + dth[j])
+                self._corr = _compose(want, _inverse((float(x[j]), float(y[j]), float(yaw[j]))))
+                cx[j:], cy[j:], cyaw[j:] = _apply(self._corr, x[j:], y[j:], yaw[j:])
+                self.rebases += 1
+        # unwrap with integer wrap counts continuing from the previous sample
+        prev = cyaw[:1] if self._last is None else np.array([self._last_yaw_c])
+        steps = np.rint((np.concatenate((prev, cyaw[:-1])) - cyaw) / _TWO_PI).astype(np.int64)
+        turns = self._turns + np.cumsum(steps)
+        self._turns = int(turns[-1])
+        self._last_yaw_c = float(cyaw[-1])
+        return cx, cy, cyaw + _TWO_PI * turns
+
+    def _consolidate(self) -> None:
+        """Move the appended chunks into the buffer (amortised: the buffer doubles when full)."""
+        if not self._chunks:
+            return
+        m = sum(len(c[0]) for c in self._chunks)
+        n = self._hi - self._lo
+        if self._hi + m > self._buf.shape[1]:
+            buf = np.zeros((8, max(self._buf.shape[1], 2 * (n + m))))
+            buf[:, :n] = self._buf[:, self._lo:self._hi]
+            self._buf, self._lo, self._hi = buf, 0, n
+        for c in self._chunks:
+            k = len(c[0])
+            for i in range(8):
+                self._buf[i, self._hi:self._hi + k] = c[i]
+            self._hi += k
+        self._chunks = []
+
+    def trim(self, t_keep: float) -> None:
+        """Forget samples older than ``t_keep - keep_s`` (keeping one before it for interpolation)."""
+        if self.keep_s is None:
+            return
+        self._consolidate()
+        i = int(np.searchsorted(self.t, t_keep - self.keep_s)) - 1
+        if i > 0:
+            self._lo += i
+
+    def pose_at(self, t: float, max_extrapolation_s: float) -> tuple[F64, float]:
+        """Interpolated (x, y, yaw_unwrapped, s_left, s_right) at ``t`` and how far it was extrapolated (s)."""
+        self._consolidate()
+        ts = self.t
+        if t <= ts[-1]:
+            if t <= ts[0]:
+                return np.array([self.x[0], self.y[0], self.yaw[0], self.sl[0], self.sr[0]]), max(0.0, ts[0] - t)
+            i = int(np.searchsorted(ts, t))
+            t0, t1 = ts[i - 1], ts[i]
+            a = (t - t0) / (t1 - t0)
+            out = np.empty(5)
+            for n, col in enumerate((self.x, self.y, self.yaw, self.sl, self.sr)):
+                out[n] = col[i - 1] + a * (col[i] - col[i - 1])
+            return out, 0.0
+        dt = t - ts[-1]
+        de = min(dt, max_extrapolation_s)
+        v, w, yaw = self.v[-1], self.w[-1], self.yaw[-1]
+        h = yaw + 0.5 * w * de
+        ds = v * de
+        out = np.array([self.x[-1] + ds * math.cos(h), self.y[-1] + ds * math.sin(h), yaw + w * de, self.sl[-1] + ds,
+                        self.sr[-1] + ds])
+        return out, dt
+
+    def segment(self, t0: float, t1: float, max_extrapolation_s: float) -> tuple[F64, F64, F64, F64, F64, F64]:
+        """Samples in (t0, t1) with interpolated end points: t, x, y, yaw, s_left, s_right."""
+        self._consolidate()
+        p0, _ = self.pose_at(t0, max_extrapolation_s)
+        p1, _ = self.pose_at(t1, max_extrapolation_s)
+        i0 = int(np.searchsorted(self.t, t0, side="right"))
+        i1 = int(np.searchsorted(self.t, t1, side="left"))
+        sl = slice(i0, max(i0, i1))
+        t = np.concatenate(([t0], self.t[sl], [t1]))
+        cols = [np.concatenate(([p0[n]], col[sl], [p1[n]])) for n, col in enumerate((self.x, self.y, self.yaw, self.sl,
+                                                                                       self.sr))]
+        return t, cols[0], cols[1], cols[2], cols[3], cols[4]
+
+
+def _compose(a: tuple[float, float, float], b: tuple[float, float, float]) -> tuple[float, float, float]:
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return (a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], a[2] + b[2])
+
+
+def _inverse(a: tuple[float, float, float]) -> tuple[float, float, float]:
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return (-c * a[0] - s * a[1], s * a[0] - c * a[1], -a[2])
+
+
+def _apply(tf: tuple[float, float, float], x: F64, y: F64, yaw: F64) -> tuple[F64, F64, F64]:
+    if tf == (0.0, 0.0, 0.0):
+        return x.copy(), y.copy(), yaw.copy()
+    c, s = math.cos(tf[2]), math.sin(tf[2])
+    return tf[0] + c * x - s * y, tf[1] + s * x + c * y, yaw + tf[2]
+
+
+# ================================================================================================ noise models
+
+
+def _step_increments(x: F64, y: F64, yaw: F64) -> F64:
+    """Body-frame increments (dx, dy, dtheta) between successive DR poses (the same as ``Pose2.between``)."""
+    c, s = np.cos(yaw[:-1]), np.sin(yaw[:-1])
+    dxw, dyw = np.diff(x), np.diff(y)
+    return np.stack((c * dxw + s * dyw, -s * dxw + c * dyw, np.diff(yaw)), axis=1)
+
+
+def _step_variances(inc: F64, dt: F64, ref_abs: F64, cfg: FusionConfig, frac: float | None = None,
+                    yaw_rad_rtm: float | None = None) -> F64:
+    """Per-step variances of (dx, dy, dtheta).
+
+    - ``odom_noise_frac^2 |d_i| D``: they sum to ``(frac D)^2`` over an interval whose total |increment| is D
+      (10 % of the increment, paper);
+    - ``floor^2 dt``: the random-walk floor (m/sqrt(s), rad/sqrt(s)) so that a still vehicle is not certain;
+    - ``odom_noise_yaw_rad_rtm^2 |ds|`` on yaw: differential wheel noise and slip grow the yaw error with the
+      distance driven (rad/sqrt(m)); 10 % of a yaw increment says nothing on a straight road.
+    """
+    f = cfg.odom_noise_frac if frac is None else frac
+    floor2 = np.array([cfg.odom_noise_floor_m**2, cfg.odom_noise_floor_m**2, cfg.odom_noise_floor_rad**2])
+    var = f * f * np.abs(inc) * ref_abs[None, :] + np.maximum(dt, 0.0)[:, None] * floor2[None, :] + 1e-12
+    q = _opt(cfg, "odom_noise_yaw_rad_rtm") if yaw_rad_rtm is None else yaw_rad_rtm
+    var[:, 2] += q * q * np.hypot(inc[:, 0], inc[:, 1])
+    return var
+
+
+def _preintegrate(t: F64, x: F64, y: F64, yaw: F64, cfg: FusionConfig, frac: float | None = None,
+                  yaw_rad_rtm: float | None = None) -> tuple[gtsam.Pose2, F64]:
+    """Pre-integrate the DR steps of one interval into one Pose2 increment and its 3x3 covariance.
+
+    The increment is ``Pose2.between`` of the end poses. With each step perturbed on the right,
+    d_i = dbar_i Exp(e_i), the composite error is e = sum_i Ad(P_n^-1 P_i) e_i, so
+    Sigma = sum_i Ad_i Sigma_i Ad_i^T (Pose2 adjoint [[R, (y, -x)], [0, 1]]).
+    """
+    inc = _step_increments(x, y, yaw)
+    var = _step_variances(inc, np.diff(t), np.abs(inc).sum(axis=0), cfg, frac, yaw_rad_rtm)
+    cn, sn = math.cos(yaw[-1]), math.sin(yaw[-1])
+    ddx, ddy = x[1:] - x[-1], y[1:] - y[-1]
+    rx, ry = cn * ddx + sn * ddy, -sn * ddx + cn * ddy
+    rth = yaw[1:] - yaw[-1]
+    ca, sa = np.cos(rth), np.sin(rth)
+    n = len(rth)
+    adj = np.zeros((n, 3, 3))
+    adj[:, 0, 0], adj[:, 0, 1], adj[:, 0, 2] = ca, -sa, ry
+    adj[:, 1, 0], adj[:, 1, 1], adj[:, 1, 2] = sa, ca, -rx
+    adj[:, 2, 2] = 1.0
+    cov = np.einsum("nij,nj,nkj->ik", adj, var, adj)
+    p0 = gtsam.Pose2(float(x[0]), float(y[0]), float(yaw[0]))
+    p1 = gtsam.Pose2(float(x[-1]), float(y[-1]), float(yaw[-1]))
+    return p0.between(p1), 0.5 * (cov + cov.T)
+
+
+def _gps_noise(cfg: FusionConfig, sigma_m: float) -> gtsam.noiseModel.Base:
+    base = gtsam.noiseModel.Isotropic.Sigma(2, sigma_m)
+    if cfg.robust == "huber":
+        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(1.345), base)
+    if cfg.robust == "cauchy":
+        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(2.3849), base)
+    return base
+
+
+def _gps_sigma(cfg: FusionConfig, hdop: float | None) -> float:
+    if cfg.gps_uere_m > 0 and hdop is not None and math.isfinite(hdop) and hdop > 0:
+        return max(hdop * cfg.gps_uere_m, 0.1)
+    return cfg.gps_sigma_m
+
+
+def _heading_error(z: float) -> Callable[[gtsam.CustomFactor, gtsam.Values, list[F64] | None], F64]:
+    """Compass factor error wrap(theta_X + b - z); Jacobians [0 0 1] on the Pose2 and [1] on the Rot2 offset."""
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians: list[F64] | None) -> F64:
+        keys = this.keys()
+        d = values.atPose2(keys[0]).theta() + values.atRot2(keys[1]).theta() - z
+        if jacobians is not None:
+            jacobians[0] = _H_POSE_THETA
+            jacobians[1] = _H_ONE
+        return np.array([_wrapf(d)])
+
+    return error
+
+
+_H_POSE_THETA = np.array([[0.0, 0.0, 1.0]])
+_H_ONE = np.array([[1.0]])
+
+
+def _heading_noise(cfg: FusionConfig) -> gtsam.noiseModel.Base:
+    base = gtsam.noiseModel.Isotropic.Sigma(1, math.radians(cfg.heading_sigma_deg))
+    return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(1.345), base)
+
+
+def _offset_rw_noise(cfg: FusionConfig, dt: float) -> gtsam.noiseModel.Base:
+    sigma = math.radians(_opt(cfg, "heading_offset_rw_deg_rthz")) * math.sqrt(max(dt, 1e-3))
+    return gtsam.noiseModel.Isotropic.Sigma(1, sigma)
+
+
+def _body_to_world_cov(theta: float, cov: F64) -> F64:
+    c, s = math.cos(theta), math.sin(theta)
+    r = np.array([[c, -s], [s, c]])
+    return r @ cov[:2, :2] @ r.T
+
+
+def _propagate_cov(cov: F64, inc: gtsam.Pose2, inc_cov: F64) -> F64:
+    """Covariance of X_k * inc (body frame) given that of X_k and of the increment."""
+    a = inc.inverse().AdjointMap()
+    return a @ cov @ a.T + inc_cov
+
+
+# ================================================================================================ alignment
+
+
+def _align_2d(p: F64, g: F64, w0: F64 | None = None, iterations: int = 10) -> tuple[float, F64, float, F64, float]:
+    """Robust 2-D rigid alignment g ~ R p + t (iteratively reweighted Kabsch, Huber weights, hard rejection).
+
+    Returns (theta, t, residual scale, weights, rotation sigma).
+    """
+    w = np.ones(len(p)) if w0 is None else w0.copy()
+    theta, tr, scale = 0.0, np.zeros(2), 1.0
+    for _ in range(iterations):
+        sw = w.sum()
+        if sw <= 0:
+            break
+        cp = (w[:, None] * p).sum(0) / sw
+        cg = (w[:, None] * g).sum(0) / sw
+        dp, dg = p - cp, g - cg
+        h = (w[:, None, None] * dp[:, :, None] * dg[:, None, :]).sum(0)
+        theta = math.atan2(h[0, 1] - h[1, 0], h[0, 0] + h[1, 1])
+        c, s = math.cos(theta), math.sin(theta)
+        rot = np.array([[c, -s], [s, c]])
+        tr = cg - rot @ cp
+        r = np.linalg.norm(g - (p @ rot.T + tr), axis=1)
+        scale = max(1.4826 * float(np.median(r[w > 0])) if (w > 0).any() else 1.0, 0.5)
+        w = np.where(r > 5.0 * scale, 0.0, np.minimum(1.0, 1.5 * scale / np.maximum(r, 1e-9)))
+    sw = max(w.sum(), 1e-9)
+    cp = (w[:, None] * p).sum(0) / sw
+    spread = float((w * ((p - cp) ** 2).sum(1)).sum())
+    sigma_rot = max(scale, 1.0) / math.sqrt(max(spread, 1e-9))
+    return theta, tr, scale, w, sigma_rot
+
+
+def _circmean(a: F64) -> float:
+    return math.atan2(float(np.mean(np.sin(a))), float(np.mean(np.cos(a))))
+
+
+# ================================================================================================ online fusion
+
+
+@dataclass
+class _State:
+    """One GPS-rate state: its fix, its DR pose, the pre-integrated odometry from the previous state."""
+
+    k: int
+    t: float
+    dr: F64  # x, y, yaw (unwrapped), s_left, s_right of dead reckoning at t
+    inc: gtsam.Pose2 | None  # from the previous state
+    inc_cov: F64 | None
+    gps: F64  # local east, north (m) of the fix
+    gps_sigma: float
+    status: str  # "used", "gate", ...
+    heading: float | None = None  # aggregated compass yaw at t (heading node)
+    node: int | None = None  # heading node index j (key B(j))
+    prov: bool = False  # estimated by the provisional filter (before the smoother started)
+    counted: str | None = None  # the status this state's fix is counted under in the diagnostics
+    est: F64 | None = None  # published (or initial) estimate x, y, yaw in the local frame
+    smoothed: F64 | None = None  # fixed-lag smoothed estimate (when it left the window; keep_history only)
+    seg: tuple[F64, ...] | None = None  # (t, x, y, yaw, s_left, s_right) of the interval, for calibration
+
+
+def _increment(st: _State) -> tuple[gtsam.Pose2, F64]:
+    assert st.inc is not None and st.inc_cov is not None
+    return st.inc, st.inc_cov
+
+
+def _node(st: _State) -> int:
+    assert st.node is not None
+    return st.node
+
+
+def _est(st: _State) -> F64:
+    assert st.est is not None
+    return st.est
+
+
+def _pose(a: F64) -> gtsam.Pose2:
+    return gtsam.Pose2(float(a[0]), float(a[1]), float(a[2]))
+
+
+class _Timing:
+    """Bounded record of update times (ms)."""
+
+    def __init__(self, n: int = 10000) -> None:
+        self.recent: deque[float] = deque(maxlen=n)
+        self.count = 0
+        self.total = 0.0
+        self.max = 0.0
+
+    def add(self, ms: float) -> None:
+        self.recent.append(ms)
+        self.count += 1
+        self.total += ms
+        self.max = max(self.max, ms)
+
+    def summary(self) -> dict[str, float]:
+        if not self.count:
+            return {"count": 0}
+        a = np.fromiter(self.recent, dtype=np.float64)
+        return {
+            "count": self.count,
+            "mean_ms": self.total / self.count,
+            "p50_ms": float(np.percentile(a, 50)),
+            "p99_ms": float(np.percentile(a, 99)),
+            "max_ms": self.max,
+        }
+
+
+class OnlineFusion:
+    """Online fusion at GPS rate with GTSAM's incremental fixed-lag smoother (iSAM2, ``cfg.lag_s``).
+
+    Feed odometry batches (any chunking), compass headings and GPS fixes on one clock. ``add_gps`` returns the
+    fused pose at the fix (or None before the first usable fix); ``pose_at`` propagates the latest fused pose with
+    odometry. Before the heading is observable (the vehicle has not moved enough yet), poses come from a
+    provisional position-only filter with ``sigma_yaw_rad = pi``.
+
+    ``backend`` is "fixed_lag" (the product) or "isam2" (plain iSAM2 without marginalisation, for benchmarks).
+    ``keep_history`` keeps every state (used by the batch modes; memory then grows with the drive).
+    """
+
+    def __init__(self, cfg: FusionConfig, track_width_m: float, *, backend: str = "fixed_lag",
+                 keep_history: bool = False) -> None:
+        if backend not in ("fixed_lag", "isam2"):
+            raise ValueError(f"backend must be 'fixed_lag' or 'isam2', got {backend!r}")
+        self.cfg = cfg
+        self.track_width_m = float(track_width_m)
+        self.backend = backend
+        self.keep_history = keep_history
+        self.history: list[_State] = []
+        self._smooth_ptr = 0
+        self._smoother_t0 = -math.inf
+        self._odom = _OdomTrack(self.track_width_m, keep_s=None if keep_history else 5.0)
+        self._heading_t: list[float] = []
+        self._heading_yaw: list[float] = []
+        self._last_heading: float | None = None
+        self._origin: F64 | None = None
+        self._states: deque[_State] = deque()  # recent states (init buffer)
+        self._last: _State | None = None
+        self._k = 0
+        self._node = 0
+        self._last_node: _State | None = None
+        self._smoother_node: _State | None = None  # newest heading node in the smoother
+        self._smoother: Any = None
+        self._est: F64 | None = None  # latest state estimate (local x, y, yaw)
+        self._cov: F64 | None = None  # its body-frame covariance
+        self._est_state: _State | None = None
+        self._offset: float | None = None  # latest compass offset estimate (rad)
+        self._prov: tuple[F64, float] | None = None  # provisional filter: position, variance
+        self._last_accept_t: float | None = None
+        self._gated_run = 0
+        self.initialised = False
+        self.init_t: float | None = None
+        self.init_alignment: tuple[float, float, float] | None = None  # DR -> local frame at the first start
+        self.counts: dict[str, Any] = {
+            "fixes_total": 0,
+            "fixes_used": 0,
+            "rejected": {r: 0 for r in _REJECT_REASONS},
+            "states": 0,
+            "heading_samples": 0,
+            "heading_dropped": 0,
+            "heading_factors": 0,
+            "reinit": 0,
+            "odom_extrapolated": 0,
+        }
+        self.timing = _Timing()
+        self.init_timing_ms: float | None = None
+
+    # ------------------------------------------------------------------------------------------------ inputs
+
+    def add_odometry(self, batch: Any) -> None:
+        """Append a dead-reckoning batch (attributes t, x_m, y_m, yaw_enu, v_m_s, yaw_rate_rad_s, s_left_m,
+        s_right_m); increments are taken between its poses (Pose2.between)."""
+        self._odom.append(batch)
+        if len(self._odom._chunks) > 200 and not self.keep_history and self._odom.t_last is not None:
+            # bounded memory without fixes too: keep what the next state needs, at most 10 minutes
+            t_last = self._odom.t_last
+            t_keep = t_last if self._last is None else max(self._last.t, t_last - 600.0)
+            self._odom.trim(t_keep)
+
+    def add_heading(self, t: float, yaw_enu: float) -> None:
+        """A compass / INS yaw sample (ENU, rad, any wrap)."""
+        if not self.cfg.use_heading or not (math.isfinite(t) and math.isfinite(yaw_enu)):
+            return
+        self._heading_t.append(float(t))
+        self._heading_yaw.append(float(yaw_enu))
+        self._last_heading = float(yaw_enu)
+        self.counts["heading_samples"] += 1
+        if len(self._heading_t) > 20000:  # no fix for a long time: keep the last 10 s
+            i = int(np.searchsorted(np.asarray(self._heading_t), t - 10.0))
+            self.counts["heading_dropped"] += i
+            del self._heading_t[:i], self._heading_yaw[:i]
+
+    def add_gps(self, t: float, east_m: float, north_m: float, hdop: float | None = None,
+                fix_quality: int = 1) -> FusedPose | None:
+        """A GPS fix in UTM metres. Returns the fused pose at ``t`` (None before any usable fix/odometry)."""
+        t0 = time.perf_counter()
+        pose: FusedPose | None
+        rej = self.counts["rejected"]
+        self.counts["fixes_total"] += 1
+        if fix_quality == 0:
+            rej["no_fix"] += 1
+            return self.pose_at(t)
+        if not (math.isfinite(t) and math.isfinite(east_m) and math.isfinite(north_m)):
+            rej["invalid"] += 1
+            return self.pose_at(t) if math.isfinite(t) else None
+        if hdop is not None and math.isfinite(hdop) and hdop > self.cfg.max_hdop:
+            rej["hdop"] += 1
+            return self.pose_at(t)
+        if self._last is not None and t <= self._last.t + 1e-6:
+            rej["out_of_order"] += 1
+            return self.pose_at(t)
+        if len(self._odom) == 0:
+            rej["no_odometry"] += 1  # no odometry yet: nothing to anchor a state to
+            return None
+        if self._origin is None:
+            self._origin = np.array([east_m, north_m])
+        gps = np.array([east_m, north_m]) - self._origin
+        state = self._new_state(t, gps, _gps_sigma(self.cfg, hdop))
+        if not self.initialised:
+            pose = self._provisional(state)
+            self._try_init()
+            if self.initialised:
+                pose = self._publish(self._last)
+                self.init_timing_ms = (time.perf_counter() - t0) * 1e3
+                self._trim()
+                return pose
+        else:
+            self._online_update(state)
+            pose = self._publish(state)
+        self._trim()
+        self.timing.add((time.perf_counter() - t0) * 1e3)
+        return pose
+
+    # ------------------------------------------------------------------------------------------------ states
+
+    def _set_status(self, st: _State, status: str) -> None:
+        """Set a fix's status and keep the counters consistent when a re-initialisation re-decides it."""
+        if st.counted == status:
+            return
+        if st.counted == "used":
+            self.counts["fixes_used"] -= 1
+        elif st.counted is not None:
+            self.counts["rejected"][st.counted] -= 1
+        if status == "used":
+            self.counts["fixes_used"] += 1
+        else:
+            self.counts["rejected"][status] += 1
+        st.counted = status
+        st.status = status
+
+    def _new_state(self, t: float, gps: F64, sigma: float) -> _State:
+        mx = _opt(self.cfg, "max_extrapolation_s")
+        dr, lag = self._odom.pose_at(t, mx)
+        if lag > 0:
+            self.counts["odom_extrapolated"] += 1
+        prev = self._last
+        inc = inc_cov = None
+        seg = None
+        if prev is not None:
+            ts, xs, ys, yaws, sls, srs = self._odom.segment(prev.t, t, mx)
+            # the segment starts at the previous state's DR pose (telescoping even when extrapolated then)
+            xs[0], ys[0], yaws[0], sls[0], srs[0] = prev.dr
+            inc, inc_cov = _preintegrate(ts, xs, ys, yaws, self.cfg)
+            if lag > mx:  # odometry stale: inflate (the vehicle may have moved at up to ~30 m/s)
+                gap = lag - mx
+                inc_cov = inc_cov + np.diag([(30.0 * gap) ** 2, (30.0 * gap) ** 2, (1.0 * gap) ** 2])
+            if self.keep_history:
+                seg = (ts, xs, ys, yaws, sls, srs)
+        state = _State(self._k, t, dr, inc, inc_cov, gps, sigma, "pending", seg=seg)
+        self._k += 1
+        self._heading_node(state)
+        self._states.append(state)
+        self._last = state
+        if self.keep_history:
+            self.history.append(state)
+        self.counts["states"] += 1
+        return state
+
+    def _heading_node(self, state: _State) -> None:
+        """Aggregate the compass samples since the previous node into one yaw at ``state.t`` (eq.-16 yaw removed)."""
+        if not self._heading_t:
+            return
+        last = self._last_node
+        if last is not None and state.t - last.t < _opt(self.cfg, "heading_dt_s"):
+            return
+        ht = np.asarray(self._heading_t)
+        hy = np.asarray(self._heading_yaw)
+        self._odom._consolidate()
+        ok = (ht >= self._odom.t[0]) & (ht <= state.t)
+        later = ht > state.t
+        self.counts["heading_dropped"] += int((~ok & ~later).sum())
+        keep_t, keep_y = ht[later].tolist(), hy[later].tolist()
+        self._heading_t, self._heading_yaw = keep_t, keep_y
+        if not ok.any():
+            return
+        ts = self._odom.t
+        dr_yaw = np.interp(ht[ok], ts, self._odom.yaw)
+        resid = _wrap(hy[ok] - dr_yaw)
+        state.heading = float(state.dr[2] + _circmean(resid))
+        state.node = self._node
+        self._node += 1
+        self._last_node = state
+        self.counts["heading_factors"] += 1
+
+    def _trim(self) -> None:
+        last = self._last
+        if last is None:
+            return
+        self._odom.trim(last.t)
+        horizon = last.t - _opt(self.cfg, "init_buffer_s")
+        while self._states and self._states[0].t < horizon:
+            self._states.popleft()
+
+    # ------------------------------------------------------------------------------------------------ provisional
+
+    def _provisional(self, state: _State) -> FusedPose:
+        """Position-only filter used until the heading is observable: the DR displacement (direction unknown)
+        inflates the variance; GPS fixes update it (gated once it has converged)."""
+        state.prov = True
+        if self._prov is None:
+            self._prov = (state.gps.copy(), state.gps_sigma**2)
+            self._set_status(state, "used")
+        else:
+            pos, var = self._prov
+            move = 0.0
+            if state.inc is not None and state.inc_cov is not None:
+                move = math.hypot(state.inc.x(), state.inc.y())
+                var += move**2 + float(np.trace(state.inc_cov[:2, :2]))
+            r = state.gps - pos
+            s = var + state.gps_sigma**2
+            if float(r @ r) / s > self.cfg.gate_sigma**2 and move < 1.0 and var < state.gps_sigma**2:
+                self._set_status(state, "gate")
+            else:
+                k = var / s
+                pos = pos + k * r
+                var = (1.0 - k) * var
+                self._set_status(state, "used")
+            self._prov = (pos, var)
+        pos, var = self._prov
+        yaw = self._last_heading if self._last_heading is not None else float(state.dr[2])
+        state.est = np.array([pos[0], pos[1], yaw])
+        sig = math.sqrt(var)
+        origin = self._origin_xy()
+        return FusedPose(state.t, float(pos[0] + origin[0]), float(pos[1] + origin[1]), _wrapf(yaw), sig, sig,
+                         math.pi)
+
+    def _origin_xy(self) -> F64:
+        assert self._origin is not None
+        return self._origin
+
+    def _try_init(self) -> None:
+        states = list(self._states)
+        if len(states) < 10:
+            return
+        p = np.array([s.dr[:2] for s in states])
+        if float(np.max(np.linalg.norm(p - p[0], axis=1))) < 5.0:
+            return
+        g = np.array([s.gps for s in states])
+        theta, tr, _, w, sigma_rot = _align_2d(p, g)
+        if sigma_rot > _opt(self.cfg, "init_yaw_sigma_rad"):
+            return
+        for s, wi in zip(states, w, strict=True):
+            s.status = "used" if wi > 0 else "init_outlier"
+        if self.init_alignment is None:
+            self.init_alignment = (theta, float(tr[0]), float(tr[1]))
+        self._start_smoother(theta, tr, sigma_rot)
+
+    def _make_smoother(self) -> Any:
+        params = gtsam.ISAM2Params()
+        params.findUnusedFactorSlots = True  # reuse the slots of marginalised factors: memory stays bounded
+        # Relinearise on rotation only (translation enters the factors linearly): x, y, theta of a pose and the
+        # compass offset. With the default 0.1 on every component, positions moving by 0.1 m re-eliminate the
+        # whole window every relinearisation step (p99 x3).
+        thresholds = gtsam.ISAM2ThresholdMap()
+        thresholds.insert(("x", np.array([1.0, 1.0, 0.05])))
+        thresholds.insert(("b", np.array([0.05])))
+        params.setRelinearizeThreshold(thresholds)
+        if self.backend == "isam2":
+            return gtsam.ISAM2(params)
+        return gtsam.IncrementalFixedLagSmoother(self.cfg.lag_s, params)
+
+    def _update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, stamps: dict[int, float]) -> None:
+        if self.backend == "isam2":
+            self._smoother.update(graph, values)
+        else:
+            self._smoother.update(graph, values, stamps)
+
+    def _start_smoother(self, theta: float, tr: F64, sigma_rot: float) -> None:
+        """Insert the buffered states (aligned DR as initial values) into a fresh smoother."""
+        cfg = self.cfg
+        self._smoother = self._make_smoother()
+        self._smoother_node = None
+        self._smoother_t0 = self._states[0].t
+        c, s = math.cos(theta), math.sin(theta)
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        stamps: dict[int, float] = {}
+        states = list(self._states)
+        first = states[0]
+        offsets = []
+        for st in states:
+            x, y, yaw = st.dr[0], st.dr[1], st.dr[2]
+            est = np.array([c * x - s * y + tr[0], s * x + c * y + tr[1], yaw + theta])
+            st.est = est
+            st.prov = False
+            values.insert(X(st.k), gtsam.Pose2(*est))
+            stamps[X(st.k)] = st.t
+            if st is first:
+                sig = np.array([2.0 * cfg.gps_sigma_m, 2.0 * cfg.gps_sigma_m, max(3.0 * sigma_rot, 0.05)])
+                graph.add(gtsam.PriorFactorPose2(X(st.k), gtsam.Pose2(*est), gtsam.noiseModel.Diagonal.Sigmas(sig)))
+            else:
+                inc, inc_cov = _increment(st)
+                graph.add(gtsam.BetweenFactorPose2(X(st.k - 1), X(st.k), inc,
+                                                   gtsam.noiseModel.Gaussian.Covariance(inc_cov)))
+            if st.status == "used":
+                graph.add(gtsam.PoseTranslationPrior2D(X(st.k), st.gps, _gps_noise(cfg, st.gps_sigma)))
+                self._set_status(st, "used")
+                self._last_accept_t = st.t
+            elif st.status == "init_outlier":
+                self._set_status(st, "init_outlier")
+            if st.heading is not None and st.node is not None:
+                offsets.append(_wrapf(st.heading - est[2]))
+        # The buffer's compass nodes are summarised into one offset prior at the newest node: a chain of offsets
+        # through the buffer would make the first lag_s of updates re-eliminate the whole window.
+        nodes = [st for st in states if st.heading is not None and st.node is not None]
+        if nodes:
+            off = np.array(offsets)
+            b0 = _circmean(off)
+            spread = float(np.sqrt(np.mean(_wrap(off - b0) ** 2)))
+            sigma_b = math.sqrt(sigma_rot**2 + spread**2 / len(off) + 0.02**2)
+            self._add_heading_factor(graph, values, stamps, nodes[-1], None, b0, prior_sigma=sigma_b)
+        if self.keep_history and self.backend == "fixed_lag":
+            # read the smoothed estimates of the whole buffer before the smoother marginalises its old part
+            self._smoother.setSmootherLag(1e12)
+            self._update(graph, values, stamps)
+            for st in states:
+                p = self._smoother.calculateEstimatePose2(X(st.k))
+                st.smoothed = np.array([p.x(), p.y(), p.theta()])
+            self._smoother.setSmootherLag(cfg.lag_s)
+        else:
+            self._update(graph, values, stamps)
+        self._after_update(states[-1])
+        self.initialised = True
+        self.init_t = states[-1].t
+        self._gated_run = 0
+
+    def _add_heading_factor(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, stamps: dict[int, float],
+                            st: _State, prev_node: _State | None, b_guess: float, prior_sigma: float = 0.5) -> None:
+        """Compass factor at ``st`` with its offset variable B(j).
+
+        The previous offset's current estimate and marginal variance, grown by the random walk, become a prior on
+        the new one (without a previous one: ``b_guess`` with ``prior_sigma``): the offset chain is marginalised
+        as it goes (a filter on the offset), so each offset hangs off one pose and the Bayes tree stays a chain.
+        A BetweenFactorRot2 chain of offsets across updates makes iSAM2 re-eliminate the whole window at most
+        marginalisation steps (measured: 22 % of updates, 7-20 ms each). Batch graphs use the chain.
+        """
+        cfg = self.cfg
+        j, z = st.node, st.heading
+        assert j is not None and z is not None
+        values.insert(B(j), gtsam.Rot2(b_guess))
+        stamps[B(j)] = st.t
+        if prev_node is None:
+            graph.add(gtsam.PriorFactorRot2(B(j), gtsam.Rot2(b_guess),
+                                            gtsam.noiseModel.Isotropic.Sigma(1, prior_sigma)))
+        else:
+            sm = self._smoother
+            b_prev = sm.calculateEstimateRot2(B(_node(prev_node))).theta()
+            var_prev = float(np.asarray(sm.marginalCovariance(B(_node(prev_node))))[0, 0])
+            rw = math.radians(_opt(cfg, "heading_offset_rw_deg_rthz"))
+            sigma = math.sqrt(var_prev + rw * rw * max(st.t - prev_node.t, 1e-3))
+            graph.add(gtsam.PriorFactorRot2(B(j), gtsam.Rot2(b_prev), gtsam.noiseModel.Isotropic.Sigma(1, sigma)))
+        graph.add(gtsam.CustomFactor(_heading_noise(cfg), [X(st.k), B(j)], _heading_error(z)))
+        self._smoother_node = st
+
+    def _after_update(self, st: _State) -> None:
+        sm = self._smoother
+        pose = sm.calculateEstimatePose2(X(st.k))
+        self._est = np.array([pose.x(), pose.y(), pose.theta()])
+        self._cov = np.asarray(sm.marginalCovariance(X(st.k)))
+        self._est_state = st
+        st.est = self._est.copy()
+        node = self._smoother_node
+        if node is not None and node is st:
+            self._offset = sm.calculateEstimateRot2(B(_node(st))).theta()
+
+    def _read_smoothed(self, t_until: float) -> None:
+        """Record the fixed-lag smoothed estimate of the states about to leave the window (keep_history only)."""
+        sm = self._smoother
+        hist = self.history
+        assert self._est_state is not None
+        t_min = self._est_state.t - self.cfg.lag_s if self.backend == "fixed_lag" else -math.inf
+        while self._smooth_ptr < len(hist) and hist[self._smooth_ptr].t < t_until:
+            st = hist[self._smooth_ptr]
+            if st.t >= t_min and (self.init_t is None or st.t >= self._smoother_t0):
+                p = sm.calculateEstimatePose2(X(st.k))
+                st.smoothed = np.array([p.x(), p.y(), p.theta()])
+            self._smooth_ptr += 1
+
+    def finish(self) -> None:
+        """End of a drive (keep_history): record the smoothed estimates of the states still in the window."""
+        if self.keep_history and self.initialised and self._smoother is not None:
+            self._read_smoothed(math.inf)
+
+    def _online_update(self, st: _State) -> None:
+        cfg = self.cfg
+        prev = self._est_state
+        assert prev is not None and self._est is not None and self._cov is not None
+        inc, inc_cov = _increment(st)
+        pred = _pose(self._est).compose(inc)
+        pred_cov = _propagate_cov(self._cov, inc, inc_cov)
+        r = st.gps - np.array([pred.x(), pred.y()])
+        s = _body_to_world_cov(pred.theta(), pred_cov) + np.eye(2) * st.gps_sigma**2
+        d2 = float(r @ np.linalg.solve(s, r))
+        accept = d2 <= cfg.gate_sigma**2
+        if not accept:
+            self._gated_run += 1
+            if self._last_accept_t is not None and st.t - self._last_accept_t > _opt(cfg, "gate_reset_s") \
+                    and self._gated_run >= 10:
+                self._reinit(st)
+                return
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        stamps = {X(st.k): st.t}
+        graph.add(gtsam.BetweenFactorPose2(X(prev.k), X(st.k), inc, gtsam.noiseModel.Gaussian.Covariance(inc_cov)))
+        values.insert(X(st.k), pred)
+        if accept:
+            graph.add(gtsam.PoseTranslationPrior2D(X(st.k), st.gps, _gps_noise(cfg, st.gps_sigma)))
+            self._set_status(st, "used")
+            self._last_accept_t = st.t
+            self._gated_run = 0
+        else:
+            self._set_status(st, "gate")
+        if self.keep_history and self.backend == "fixed_lag":
+            self._read_smoothed(st.t - cfg.lag_s)  # the states this update will marginalise
+        if st.heading is not None and st.node is not None:
+            prev_node = self._smoother_node
+            if prev_node is not None and self.backend == "fixed_lag" and prev.t - prev_node.t > 0.9 * cfg.lag_s:
+                prev_node = None  # its offset variable has been marginalised: start a new chain
+            if prev_node is None or self._offset is None:
+                b_guess = _wrapf(st.heading - pred.theta())
+            else:
+                b_guess = self._offset
+            self._add_heading_factor(graph, values, stamps, st, prev_node, b_guess)
+        self._update(graph, values, stamps)
+        self._after_update(st)
+
+    def _reinit(self, st: _State) -> None:
+        """Divergence: every fix gated out for ``gate_reset_s``. Restart from the buffered fixes."""
+        self.counts["reinit"] += 1
+        self.initialised = False
+        self._smoother = None
+        self._smoother_node = None
+        self._offset = None
+        self._set_status(st, "gate")
+        self._prov = (st.gps.copy(), st.gps_sigma**2)
+        self._try_init()
+        if not self.initialised:
+            self._est_state = None
+
+    # ------------------------------------------------------------------------------------------------ outputs
+
+    def _publish(self, st: _State | None) -> FusedPose | None:
+        if st is None or self._est is None or self._origin is None:
+            return None
+        if st is not self._est_state:
+            return self.pose_at(st.t)
+        est, cov = self._est, self._cov
+        assert cov is not None
+        wc = _body_to_world_cov(float(est[2]), cov)
+        return FusedPose(st.t, float(est[0] + self._origin[0]), float(est[1] + self._origin[1]),
+                         _wrapf(float(est[2])), math.sqrt(max(wc[0, 0], 0.0)), math.sqrt(max(wc[1, 1], 0.0)),
+                         math.sqrt(max(cov[2, 2], 0.0)))
+
+    def pose_at(self, t: float) -> FusedPose | None:
+        """The latest fused pose propagated with odometry to ``t`` (None before the first usable fix)."""
+        if self._origin is None or len(self._odom) == 0:
+            return None
+        if not self.initialised or self._est_state is None:
+            if self._prov is None:
+                return None
+            pos, var = self._prov
+            yaw = self._last_heading if self._last_heading is not None else 0.0
+            sig = math.sqrt(var)
+            return FusedPose(t, float(pos[0] + self._origin[0]), float(pos[1] + self._origin[1]), _wrapf(yaw), sig,
+                             sig, math.pi)
+        st = self._est_state
+        mx = _opt(self.cfg, "max_extrapolation_s")
+        if abs(t - st.t) < 1e-9:
+            return self._publish(st)
+        ts, xs, ys, yaws, _, _ = self._odom.segment(min(st.t, t), max(st.t, t), mx)
+        end = 0 if t > st.t else -1  # the state's own DR pose (it may have been extrapolated)
+        xs[end], ys[end], yaws[end] = st.dr[0], st.dr[1], st.dr[2]
+        inc, inc_cov = _preintegrate(ts, xs, ys, yaws, self.cfg)
+        if t < st.t:
+            inc = inc.inverse()
+        assert self._est is not None and self._cov is not None
+        pose = _pose(self._est).compose(inc)
+        cov = _propagate_cov(self._cov, inc, inc_cov)
+        wc = _body_to_world_cov(pose.theta(), cov)
+        return FusedPose(t, float(pose.x() + self._origin[0]), float(pose.y() + self._origin[1]), _wrapf(pose.theta()),
+                         math.sqrt(max(wc[0, 0], 0.0)), math.sqrt(max(wc[1, 1], 0.0)), math.sqrt(max(cov[2, 2], 0.0)))
+
+    def diagnostics(self) -> dict[str, Any]:
+        """Counters (fixes used, rejected by reason, states, heading factors), update-time statistics (ms),
+        the compass offset estimate and whether the smoother is initialised."""
+        d: dict[str, Any] = {k: (dict(v) if isinstance(v, dict) else v) for k, v in self.counts.items()}
+        d["fixes_rejected"] = sum(self.counts["rejected"].values())
+        d["update_ms"] = self.timing.summary()
+        d["init_update_ms"] = self.init_timing_ms
+        d["initialised"] = self.initialised
+        d["init_t"] = self.init_t
+        d["backend"] = self.backend
+        d["lag_s"] = self.cfg.lag_s
+        d["compass_offset_deg"] = None if self._offset is None else math.degrees(self._offset)
+        d["odom_rebases"] = self._odom.rebases
+        d["odom_dropped"] = self._odom.dropped
+        return d
+
+
+# ================================================================================================ offline (whole drive)
+
+
+@dataclass
+class _OdomArrays:
+    """OdometryBatch-like columns (duck-typed input converted to float arrays)."""
+
+    t: F64
+    x_m: F64
+    y_m: F64
+    yaw_enu: F64
+    v_m_s: F64
+    yaw_rate_rad_s: F64
+    s_left_m: F64
+    s_right_m: F64
+
+    @classmethod
+    def of(cls, odom: Any) -> _OdomArrays:
+        return cls(*(np.asarray(getattr(odom, f), dtype=np.float64) for f in _ODOM_FIELDS))
+
+    def slice(self, i0: int, i1: int) -> _OdomArrays:
+        return _OdomArrays(*(getattr(self, f)[i0:i1] for f in _ODOM_FIELDS))
+
+
+_ODOM_FIELDS = ("t", "x_m", "y_m", "yaw_enu", "v_m_s", "yaw_rate_rad_s", "s_left_m", "s_right_m")
+
+
+def _as_opt_array(a: Any, n: int) -> F64:
+    if a is None:
+        return np.full(n, np.nan)
+    out = np.array([np.nan if v is None else v for v in a], dtype=np.float64) if not isinstance(a, np.ndarray) \
+        else a.astype(np.float64)
+    return out if len(out) == n else np.full(n, np.nan)
+
+
+def _run_online(odom: _OdomArrays, gps_t: F64, gps_e: F64, gps_n: F64, gps_hdop: F64, gps_fix: F64 | None,
+                heading_t: F64, heading_yaw: F64, cfg: FusionConfig, track_width_m: float, *,
+                keep_history: bool = False, backend: str = "fixed_lag") -> tuple[OnlineFusion, list[FusedPose]]:
+    """Replay a whole drive through `OnlineFusion` in time order: odometry up to (and including) the first
+    sample at or after each fix, the compass samples up to the fix, then the fix."""
+    fusion = OnlineFusion(cfg, track_width_m, keep_history=keep_history, backend=backend)
+    order = np.argsort(gps_t, kind="stable")
+    i_odom = 0
+    i_head = 0
+    h_order = np.argsort(heading_t, kind="stable")
+    ht, hy = heading_t[h_order], heading_yaw[h_order]
+    published: list[FusedPose] = []
+    n_odom = len(odom.t)
+    for i in order:
+        t = float(gps_t[i])
+        j = min(int(np.searchsorted(odom.t, t, side="left")) + 1, n_odom)
+        if j > i_odom:
+            fusion.add_odometry(odom.slice(i_odom, j))
+            i_odom = j
+        jh = int(np.searchsorted(ht, t, side="right"))
+        for m in range(i_head, jh):
+            fusion.add_heading(float(ht[m]), float(hy[m]))
+        i_head = max(i_head, jh)
+        hd = float(gps_hdop[i])
+        q = 1 if gps_fix is None or not np.isfinite(gps_fix[i]) else int(gps_fix[i])
+        pose = fusion.add_gps(t, float(gps_e[i]), float(gps_n[i]), hd if math.isfinite(hd) else None, q)
+        if pose is not None:
+            published.append(pose)
+    if i_odom < n_odom:
+        fusion.add_odometry(odom.slice(i_odom, n_odom))
+    fusion.finish()
+    return fusion, published
+
+
+def _prepare(odom: Any, gps_t: Any, gps_east_m: Any, gps_north_m: Any, gps_hdop: Any, heading_t: Any,
+             heading_yaw_enu: Any, gps_fix: Any) -> tuple[_OdomArrays, F64, F64, F64, F64, F64 | None, F64, F64]:
+    od = _OdomArrays.of(odom)
+    gt = np.asarray(gps_t, dtype=np.float64)
+    ge = np.asarray(gps_east_m, dtype=np.float64)
+    gn = np.asarray(gps_north_m, dtype=np.float64)
+    gh = _as_opt_array(gps_hdop, len(gt))
+    gf = None if gps_fix is None else _as_opt_array(gps_fix, len(gt))
+    ht = np.zeros(0) if heading_t is None else np.asarray(heading_t, dtype=np.float64)
+    hy = np.zeros(0) if heading_yaw_enu is None else np.asarray(heading_yaw_enu, dtype=np.float64)
+    return od, gt, ge, gn, gh, gf, ht, hy
+
+
+def _gn(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int = 30,
+        rel_tol: float = 1e-7) -> gtsam.Values:
+    """Gauss-Newton: linearise, solve the linear system (GTSAM's multifrontal Cholesky, COLAMD ordering),
+    retract; until the error stops decreasing.
+
+    Written out rather than `gtsam.GaussNewtonOptimizer`, which is 20-50x slower per iteration here as soon as
+    the graph holds a Python `CustomFactor` (measured with gtsam 4.3.0: 8-13 s against 0.35 s on 30,000 poses).
+    """
+    err = graph.error(values)
+    for _ in range(max_iterations):
+        new = values.retract(graph.linearize(values).optimize())
+        new_err = graph.error(new)
+        if new_err > err * (1.0 + 1e-9) + 1e-12:
+            break
+        values, old = new, err
+        err = new_err
+        if old - err <= rel_tol * old + 1e-12:
+            break
+    return values
+
+
+def _heading_graph(states: Sequence[_State], cfg: FusionConfig, values: gtsam.Values,
+                   key_of: Callable[[_State], int]) -> gtsam.NonlinearFactorGraph:
+    """Compass factors and the random-walk chain of compass offsets for the whole drive."""
+    graph = gtsam.NonlinearFactorGraph()
+    prev: _State | None = None
+    for st in states:
+        if st.heading is None or st.node is None or st.est is None:
+            continue
+        b0 = _wrapf(st.heading - float(st.est[2]))
+        values.insert(B(st.node), gtsam.Rot2(b0))
+        if prev is None:
+            graph.add(gtsam.PriorFactorRot2(B(st.node), gtsam.Rot2(b0), gtsam.noiseModel.Isotropic.Sigma(1, 0.5)))
+        else:
+            graph.add(gtsam.BetweenFactorRot2(B(_node(prev)), B(st.node), gtsam.Rot2(0.0),
+                                              _offset_rw_noise(cfg, st.t - prev.t)))
+        graph.add(gtsam.CustomFactor(_heading_noise(cfg), [key_of(st), B(st.node)], _heading_error(st.heading)))
+        prev = st
+    return graph
+
+
+_CANDIDATE = ("used", "gate", "init_outlier")
+
+
+def _gps_graph(states: Sequence[_State], cfg: FusionConfig, key_of: Callable[[_State], int],
+               accepted: set[int]) -> gtsam.NonlinearFactorGraph:
+    graph = gtsam.NonlinearFactorGraph()
+    for st in states:
+        if st.k in accepted:
+            graph.add(gtsam.PoseTranslationPrior2D(key_of(st), st.gps, _gps_noise(cfg, st.gps_sigma)))
+    return graph
+
+
+def _regate(states: Sequence[_State], result: gtsam.Values, cfg: FusionConfig,
+            key_of: Callable[[_State], int]) -> set[int]:
+    """Fixes whose residual after a robust solve is within ``gate_sigma`` GPS sigmas."""
+    keep = set()
+    for st in states:
+        if st.status not in _CANDIDATE:
+            continue
+        p = result.atPose2(key_of(st))
+        r = math.hypot(st.gps[0] - p.x(), st.gps[1] - p.y())
+        if r <= cfg.gate_sigma * st.gps_sigma:
+            keep.add(st.k)
+    return keep
+
+
+def _solve_gated(base: gtsam.NonlinearFactorGraph, values: gtsam.Values, states: Sequence[_State],
+                 cfg: FusionConfig, key_of: Callable[[_State], int]) -> tuple[gtsam.Values, set[int]]:
+    """Gauss-Newton with the online pass's accepted fixes, then re-gate every fix on the residuals and re-solve."""
+    accepted = {st.k for st in states if st.status == "used"}
+    result = values
+    for _ in range(3):
+        graph = gtsam.NonlinearFactorGraph()
+        graph.push_back(base)
+        graph.push_back(_gps_graph(states, cfg, key_of, accepted))
+        result = _gn(graph, result)
+        regated = _regate(states, result, cfg, key_of)
+        if regated == accepted:
+            break
+        accepted = regated
+    return result, accepted
+
+
+def fuse_batch(odom: Any, gps_t: Any, gps_east_m: Any, gps_north_m: Any, gps_hdop: Any, heading_t: Any,
+               heading_yaw_enu: Any, cfg: FusionConfig, track_width_m: float, *,
+               gps_fix: Any = None) -> dict[str, Any]:
+    """Paper mode: batch Gauss-Newton over the whole drive.
+
+    One Pose2 state per odometry sample plus one inserted at each fix's timestamp (Fig. 5), BetweenFactorPose2
+    per 100 Hz step, PoseTranslationPrior2D per accepted fix, compass factors with a random-walk offset. Initial
+    values and the first gating come from an online pass; the fixes are then re-gated on the residuals of the
+    robust batch solution. With ``cfg.calibrate`` the odometry is first re-integrated with the wheel radius scales
+    and track width from `calibrate`.
+
+    Returns arrays ``t, x_m, y_m, yaw_enu`` (UTM metres, ENU yaw) and ``is_fix`` (state at a fix), plus
+    ``diagnostics`` (a dict) and, when calibrating, ``calibration`` (the dict of `calibrate`).
+    """
+    args = _prepare(odom, gps_t, gps_east_m, gps_north_m, gps_hdop, heading_t, heading_yaw_enu, gps_fix)
+    calibration = None
+    t_start = time.perf_counter()
+    if cfg.calibrate:
+        calibration = _calibrate(*args, cfg, track_width_m)
+        if calibration["applied"]:
+            args = (reintegrate(args[0], calibration), *args[1:])
+            track_width_m = calibration["track_width_m"]
+    fusion, _ = _run_online(*args, cfg, track_width_m, keep_history=True)
+    states = fusion.history
+    diag: dict[str, Any] = {"online_pass": fusion.diagnostics()}
+    if not states or fusion._origin is None:
+        return {"t": np.zeros(0), "x_m": np.zeros(0), "y_m": np.zeros(0), "yaw_enu": np.zeros(0),
+                "is_fix": np.zeros(0, dtype=bool), "diagnostics": diag, "calibration": calibration}
+    _fill_estimates(fusion)
+    track = fusion._odom
+    track._consolidate()
+    # --- nodes: every odometry sample plus the fix states (a fix on a sample shares its state)
+    rec_t = np.array([st.t for st in states])
+    samp_t = track.t
+    near = np.zeros(len(samp_t), dtype=bool)
+    pos = np.searchsorted(samp_t, rec_t)
+    for off in (-1, 0):
+        idx = np.clip(pos + off, 0, len(samp_t) - 1)
+        close = np.abs(samp_t[idx] - rec_t) < 1e-6
+        near[idx[close]] = True
+    keep_samp = ~near
+    t_all = np.concatenate((samp_t[keep_samp], rec_t))
+    dr_rec = np.array([st.dr[:3] for st in states])
+    x_all = np.concatenate((track.x[keep_samp], dr_rec[:, 0]))
+    y_all = np.concatenate((track.y[keep_samp], dr_rec[:, 1]))
+    yaw_all = np.concatenate((track.yaw[keep_samp], dr_rec[:, 2]))
+    is_rec = np.concatenate((np.zeros(keep_samp.sum(), dtype=bool), np.ones(len(states), dtype=bool)))
+    rec_idx = np.concatenate((np.full(keep_samp.sum(), -1), np.arange(len(states))))
+    order = np.argsort(t_all, kind="stable")
+    t_all, x_all, y_all, yaw_all, is_rec, rec_idx = (a[order] for a in (t_all, x_all, y_all, yaw_all, is_rec,
+                                                                         rec_idx))
+    n = len(t_all)
+    node_of_rec = np.empty(len(states), dtype=np.int64)
+    node_of_rec[rec_idx[is_rec]] = np.flatnonzero(is_rec)
+    # --- per-step variances: each fix interval's variance split over its steps (see module docstring)
+    inc = _step_increments(x_all, y_all, yaw_all)
+    group = np.cumsum(is_rec)[:-1]  # steps after the g-th record belong to interval g
+    absinc = np.abs(inc)
+    ref = np.zeros((int(group.max()) + 1 if len(group) else 1, 3))
+    np.add.at(ref, group, absinc)
+    var = _step_variances(inc, np.diff(t_all), np.zeros(3), cfg)
+    var += cfg.odom_noise_frac**2 * absinc * ref[group]
+    # --- initial values: from the preceding (or, before the first, the following) fix state's estimate
+    anchor = np.maximum.accumulate(np.where(is_rec, np.arange(n), -1))
+    first_rec = int(np.flatnonzero(is_rec)[0])
+    anchor[anchor < 0] = first_rec
+    values = gtsam.Values()
+    dr_poses = [gtsam.Pose2(float(x_all[i]), float(y_all[i]), float(yaw_all[i])) for i in range(n)]
+    est_of_node: dict[int, gtsam.Pose2] = {}
+    for r, st in enumerate(states):
+        est_of_node[int(node_of_rec[r])] = _pose(_est(st))
+    for i in range(n):
+        a = int(anchor[i])
+        if a == i:
+            values.insert(X(i), est_of_node[i])
+        else:
+            values.insert(X(i), est_of_node[a].compose(dr_poses[a].between(dr_poses[i])))
+    base = gtsam.NonlinearFactorGraph()
+    for i in range(n - 1):
+        base.add(gtsam.BetweenFactorPose2(X(i), X(i + 1), dr_poses[i].between(dr_poses[i + 1]),
+                                          gtsam.noiseModel.Diagonal.Variances(var[i])))
+    base.add(gtsam.PriorFactorPose2(X(int(node_of_rec[0])), _pose(_est(states[0])),
+                                    gtsam.noiseModel.Diagonal.Sigmas(np.array([100.0, 100.0, math.pi]))))
+    rec_pos = {st.k: r for r, st in enumerate(states)}
+
+    def key_of(st: _State) -> int:
+        return int(X(int(node_of_rec[rec_pos[st.k]])))
+
+    base.push_back(_heading_graph(states, cfg, values, key_of))
+    result, accepted = _solve_gated(base, values, states, cfg, key_of)
+    xs = np.array([result.atPose2(X(i)).x() for i in range(n)])
+    ys = np.array([result.atPose2(X(i)).y() for i in range(n)])
+    yaws = np.array([result.atPose2(X(i)).theta() for i in range(n)])
+    candidates = sum(1 for st in states if st.status in _CANDIDATE)
+    diag.update({
+        "mode": "paper",
+        "states": n,
+        "fix_states": len(states),
+        "fixes_total": fusion.counts["fixes_total"],
+        "fixes_used": len(accepted),
+        "fixes_rejected": fusion.counts["fixes_total"] - len(accepted),
+        # hard rejections as in the online pass; "gate": fixes whose residual after the robust batch solve
+        # exceeds gate_sigma GPS sigmas
+        "rejected": {k: v for k, v in fusion.counts["rejected"].items() if k not in ("gate", "init_outlier")}
+        | {"gate": candidates - len(accepted)},
+        "heading_factors": sum(1 for st in states if st.node is not None),
+        "solve_s": time.perf_counter() - t_start,
+    })
+    return {"t": t_all, "x_m": xs + fusion._origin[0], "y_m": ys + fusion._origin[1], "yaw_enu": _wrap(yaws),
+            "is_fix": is_rec, "diagnostics": diag, "calibration": calibration}
+
+
+def _fill_estimates(fusion: OnlineFusion) -> None:
+    """Give every state an initial estimate: states estimated by the provisional filter (before the smoother
+    started) get the aligned dead reckoning, and those without one the DR composed on the previous estimate."""
+    align = fusion.init_alignment
+    prev: _State | None = None
+    for st in fusion.history:
+        if st.smoothed is not None:
+            st.est = st.smoothed.copy()
+        elif st.prov and align is not None:
+            th, tx, ty = align
+            c, s = math.cos(th), math.sin(th)
+            x, y = st.dr[0], st.dr[1]
+            st.est = np.array([c * x - s * y + tx, s * x + c * y + ty, st.dr[2] + th])
+        if st.est is None:
+            if prev is not None and prev.est is not None:
+                p = gtsam.Pose2(*prev.est).compose(
+                    gtsam.Pose2(*prev.dr[:3]).between(gtsam.Pose2(*st.dr[:3])))
+                st.est = np.array([p.x(), p.y(), p.theta()])
+            else:
+                st.est = np.array([st.gps[0], st.gps[1], st.dr[2]])
+        prev = st
+
+
+def fuse_online(odom: Any, gps_t: Any, gps_east_m: Any, gps_north_m: Any, gps_hdop: Any, heading_t: Any,
+                heading_yaw_enu: Any, cfg: FusionConfig, track_width_m: float, *,
+                gps_fix: Any = None) -> dict[str, Any]:
+    """Online mode offline: replay the drive through `OnlineFusion`.
+
+    Returns arrays ``t, x_m, y_m, yaw_enu``: the fixed-lag smoother's estimate of each fix state when it left
+    the ``lag_s`` window (so using up to ``lag_s`` of later data; ``smoothed`` is False for the few states the
+    smoother never held, e.g. parked before the heading became observable, which keep their real-time value);
+    ``published_t, published_x_m, published_y_m, published_yaw_enu, published_sigma_x_m, published_sigma_y_m,
+    published_sigma_yaw_rad``: the poses published in real time at each fix, as the daemon would (filtered: data
+    up to the fix only); ``diagnostics`` and ``calibration``. With ``cfg.calibrate`` the odometry is first re-integrated with the calibration of the whole
+    drive (`calibrate`)."""
+    args = _prepare(odom, gps_t, gps_east_m, gps_north_m, gps_hdop, heading_t, heading_yaw_enu, gps_fix)
+    calibration = None
+    if cfg.calibrate:
+        calibration = _calibrate(*args, cfg, track_width_m)
+        if calibration["applied"]:
+            args = (reintegrate(args[0], calibration), *args[1:])
+            track_width_m = calibration["track_width_m"]
+    fusion, published = _run_online(*args, cfg, track_width_m, keep_history=True)
+    out: dict[str, Any] = {}
+    # the fixed-lag smoothed estimate of every fix state (what the smoother held when it left the window)
+    hist = [st for st in fusion.history if st.smoothed is not None or st.est is not None]
+    origin = fusion._origin if fusion._origin is not None else np.zeros(2)
+    best = [st.smoothed if st.smoothed is not None else _est(st) for st in hist]
+    out["t"] = np.array([st.t for st in hist])
+    out["x_m"] = np.array([p[0] + origin[0] for p in best])
+    out["y_m"] = np.array([p[1] + origin[1] for p in best])
+    out["yaw_enu"] = _wrap(np.array([p[2] for p in best]))
+    out["smoothed"] = np.array([st.smoothed is not None for st in hist])
+    # the poses published in real time, as the daemon would
+    for f in ("t", "x_m", "y_m", "yaw_enu", "sigma_x_m", "sigma_y_m", "sigma_yaw_rad"):
+        out[f"published_{f}"] = np.array([getattr(p, f) for p in published])
+    out["diagnostics"] = fusion.diagnostics() | {"mode": "online"}
+    out["calibration"] = calibration
+    return out
+
+
+def fuse(odom: Any, gps_t: Any, gps_east_m: Any, gps_north_m: Any, gps_hdop: Any, heading_t: Any,
+         heading_yaw_enu: Any, cfg: FusionConfig, track_width_m: float, *, gps_fix: Any = None) -> dict[str, Any]:
+    """`fuse_batch` when ``cfg.mode == "paper"``, else `fuse_online`."""
+    f = fuse_batch if cfg.mode == "paper" else fuse_online
+    return f(odom, gps_t, gps_east_m, gps_north_m, gps_hdop, heading_t, heading_yaw_enu, cfg, track_width_m,
+             gps_fix=gps_fix)
+
+
+# ================================================================================================ calibration
+
+
+def _eq16_end(dsl: F64, dsr: F64, k_left: float, k_right: float, b: float) -> tuple[float, float, float]:
+    """End pose of eq. 16 integrated from the origin over scaled wheel-distance increments."""
+    l, r = k_left * dsl, k_right * dsr
+    if _DeadReckoning is not None:
+        dr = _DeadReckoning(b)
+        x, y, yaw = dr.process(np.ascontiguousarray(l), np.ascontiguousarray(r))
+        return float(x[-1]), float(y[-1]), float(yaw[-1])
+    ds = 0.5 * (l + r)
+    dth = (r - l) / b
+    th = np.cumsum(dth)
+    mid = th - 0.5 * dth
+    return float(np.sum(ds * np.cos(mid))), float(np.sum(ds * np.sin(mid))), float(th[-1])
+
+
+def reintegrate(odom: Any, calibration: dict[str, Any]) -> _OdomArrays:
+    """Dead reckoning (eq. 16) re-integrated from the cumulative wheel distances with the calibration's radius
+    scales and track width, starting at the first pose of ``odom``."""
+    od = _OdomArrays.of(odom)
+    kl, kr, b = calibration["radius_scale_left"], calibration["radius_scale_right"], calibration["track_width_m"]
+    dsl = np.diff(od.s_left_m) * kl
+    dsr = np.diff(od.s_right_m) * kr
+    x0, y0, yaw0 = float(od.x_m[0]), float(od.y_m[0]), float(od.yaw_enu[0])
+    if _DeadReckoning is not None:
+        dr = _DeadReckoning(b, x0, y0, yaw0)
+        x, y, yaw = (np.asarray(a) for a in dr.process(np.ascontiguousarray(dsl), np.ascontiguousarray(dsr)))
+    else:
+        ds = 0.5 * (dsl + dsr)
+        dth = (dsr - dsl) / b
+        th = yaw0 + np.cumsum(dth)
+        mid = th - 0.5 * dth
+        x = x0 + np.cumsum(ds * np.cos(mid))
+        y = y0 + np.cumsum(ds * np.sin(mid))
+        yaw = th
+    x, y, yaw = (np.concatenate(([v0], a)) for v0, a in ((x0, x), (y0, y), (yaw0, yaw)))
+    dt = np.diff(od.t)
+    w = np.concatenate(([0.0], np.diff(yaw) / np.where(dt > 0, dt, np.inf)))
+    return _OdomArrays(od.t.copy(), x, y, yaw, od.v_m_s * 0.5 * (kl + kr), w, od.s_left_m * kl, od.s_right_m * kr)
+
+
+def _calib_between_error(meas: gtsam.Pose2, jac: F64, c0: F64) -> Callable[..., F64]:
+    """Odometry factor with calibration: error = Log((meas * Exp(J (c - c0)))^-1 * X_a^-1 X_b)."""
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians: list[F64] | None) -> F64:
+        keys = this.keys()
+        xa, xb = values.atPose2(keys[0]), values.atPose2(keys[1])
+        dc = values.atVector(keys[2]) - c0
+        if jacobians is None:
+            m = meas.compose(gtsam.Pose2.Expmap(jac @ dc))
+            return np.asarray(gtsam.Pose2.Logmap(m.between(xa.between(xb))))
+        he = np.zeros((3, 3), order="F")
+        h1 = np.zeros((3, 3), order="F")
+        h2 = np.zeros((3, 3), order="F")
+        hm = np.zeros((3, 3), order="F")
+        hh = np.zeros((3, 3), order="F")
+        hl = np.zeros((3, 3), order="F")
+        m = meas.compose(gtsam.Pose2.Expmap(jac @ dc, he))
+        h = xa.between(xb, h1, h2)
+        e_pose = m.between(h, hm, hh)
+        e = np.asarray(gtsam.Pose2.Logmap(e_pose, hl))
+        lh = hl @ hh
+        jacobians[0] = lh @ h1
+        jacobians[1] = lh @ h2
+        jacobians[2] = hl @ hm @ he @ jac
+        return e
+
+    return error
+
+
+def calibrate(odom: Any, gps_t: Any, gps_east_m: Any, gps_north_m: Any, gps_hdop: Any, heading_t: Any,
+              heading_yaw_enu: Any, track_width_m: float, cfg: FusionConfig | None = None, *,
+              gps_fix: Any = None) -> dict[str, Any]:
+    """Estimate each wheel's rolling-radius scale and the track width from GPS over the drive.
+
+    A GPS-rate graph with one extra `gtsam.Vector3` variable ``C = (k_left, k_right, b)``: each odometry factor's
+    measured increment is the pre-integrated DR increment corrected to first order in ``C`` (the Jacobian of the
+    eq. 16 re-integration of the wheel distances over that interval, by central differences), solved by
+    Gauss-Newton with robust GPS factors and re-gating, twice (re-linearising the increments at the estimate).
+
+    The scales multiply the radii that produced ``odom`` (new ``radius_scale`` = old x returned scale). Returns
+    ``radius_scale_left, radius_scale_right, track_width_m`` with their 1-sigma (``sigma_*``), ``distance_m``,
+    ``fixes_used``, ``reliable`` (sigmas small enough to apply: 0.5 % on the radii, 3 % on the track) and
+    ``applied`` (reliable and ``cfg.calibrate``; what `fuse_batch` / `fuse_online` then do).
+    """
+    cfg = cfg if cfg is not None else FusionConfig()
+    args = _prepare(odom, gps_t, gps_east_m, gps_north_m, gps_hdop, heading_t, heading_yaw_enu, gps_fix)
+    return _calibrate(*args, cfg, track_width_m)
+
+
+def _coarse_calibration(od: _OdomArrays, gt: F64, ge: F64, gn: F64, gf: F64 | None, b_nom: float,
+                        baseline_s: float = 5.0) -> dict[str, Any]:
+    """A first, linear estimate of the calibration from GPS course and displacement (no initial values needed).
+
+    With true wheel distances k_l m_l, k_r m_r and measured m_l, m_r integrated by eq. 16 with track b_nom, the
+    true heading is theta = (k b_nom / b) theta_dr + ((k_r - k_l) / b) s_dr (k the mean scale, s_dr the DR
+    distance). So the change of (GPS course - DR course) over a baseline is c dtheta_dr + a ds_dr with
+    c = k b_nom / b - 1 and a = (k_r - k_l) / b: a robust linear regression on many baselines. The mean scale k is
+    the median ratio of GPS to DR displacement over the same baselines.
+    """
+    track = _OdomTrack(b_nom, keep_s=None)
+    track.append(od)
+    track._consolidate()
+    ok = np.isfinite(ge) & np.isfinite(gn) & (gt >= track.t[0]) & (gt <= track.t[-1])
+    if gf is not None:
+        ok &= ~(gf == 0)
+    t, e, n = gt[ok], ge[ok], gn[ok]
+    out: dict[str, Any] = {"radius_scale_left": 1.0, "radius_scale_right": 1.0, "track_width_m": b_nom, "ok": False}
+    if len(t) < 50:
+        return out
+    dx, dy, dyaw = (np.interp(t, track.t, c) for c in (track.x, track.y, track.yaw))
+    s_dr = np.interp(t, track.t, 0.5 * (track.sl + track.sr))
+    # course over +-1 s around each fix, GPS and DR
+    lo = np.searchsorted(t, t - 1.0)
+    hi = np.minimum(np.searchsorted(t, t + 1.0, side="right") - 1, len(t) - 1)
+    ge_d, gn_d = e[hi] - e[lo], n[hi] - n[lo]
+    de_d, dn_d = dx[hi] - dx[lo], dy[hi] - dy[lo]
+    dist_dr = np.hypot(de_d, dn_d)
+    straight = np.abs(dyaw[hi] - dyaw[lo]) < 0.15
+    good = (dist_dr > 6.0) & straight & (hi > lo)
+    phi = _wrap(np.arctan2(gn_d, ge_d) - np.arctan2(dn_d, de_d))
+    idx = np.flatnonzero(good)
+    if len(idx) < 30:
+        return out
+    # baselines: each good course sample paired with the one baseline_s later
+    j = np.searchsorted(t[idx], t[idx] + baseline_s)
+    have = j < len(idx)
+    i0, i1 = idx[have], idx[j[have]]
+    if len(i0) < 20:
+        return out
+    y = _wrap(phi[i1] - phi[i0])
+    a_mat = np.stack((dyaw[i1] - dyaw[i0], s_dr[i1] - s_dr[i0]), 1)
+    w = np.ones(len(y))
+    coef = np.zeros(2)
+    for _ in range(10):  # IRLS, Huber weights on a MAD scale
+        sw = np.sqrt(w)
+        coef = np.linalg.lstsq(a_mat * sw[:, None], y * sw, rcond=None)[0]
+        r = y - a_mat @ coef
+        scale = max(1.4826 * float(np.median(np.abs(r))), 1e-3)
+        w = np.where(np.abs(r) > 5 * scale, 0.0, np.minimum(1.0, 1.5 * scale / np.maximum(np.abs(r), 1e-12)))
+    c, a = float(coef[0]), float(coef[1])
+    # mean scale: median ratio of GPS to DR displacement over long baselines (>= 20 s and 40 m)
+    ok_fix = np.flatnonzero(np.isfinite(e))
+    j2 = np.searchsorted(t, t[ok_fix] + 4.0 * baseline_s)
+    have2 = j2 < len(t)
+    k0, k1 = ok_fix[have2], j2[have2]
+    g_disp = np.hypot(e[k1] - e[k0], n[k1] - n[k0])
+    d_disp = np.hypot(dx[k1] - dx[k0], dy[k1] - dy[k0])
+    long = d_disp > 40.0
+    if long.sum() < 10:
+        return out
+    k = float(np.median(g_disp[long] / d_disp[long]))
+    turned = float(np.sum(np.abs(np.diff(track.yaw))))
+    b = k * b_nom / (1.0 + c) if turned > 2 * math.pi and abs(c) < 0.5 else b_nom
+    out.update({"radius_scale_left": k - 0.5 * a * b, "radius_scale_right": k + 0.5 * a * b, "track_width_m": b,
+                "ok": True, "baselines": len(y)})
+    return out
+
+
+def _calibrate(od: _OdomArrays, gt: F64, ge: F64, gn: F64, gh: F64, gf: F64 | None, ht: F64, hy: F64,
+               cfg: FusionConfig, track_width_m: float) -> dict[str, Any]:
+    """Coarse linear estimate, re-integration with it, then the graph refinement on the re-integrated odometry."""
+    t_start = time.perf_counter()
+    coarse = _coarse_calibration(od, gt, ge, gn, gf, float(track_width_m))
+    od1 = reintegrate(od, coarse) if coarse["ok"] else od
+    fine = _calibrate_graph(od1, gt, ge, gn, gh, gf, ht, hy, cfg, coarse["track_width_m"])
+    kl0, kr0 = coarse["radius_scale_left"], coarse["radius_scale_right"]
+    out = dict(fine)
+    out["radius_scale_left"] = kl0 * fine["radius_scale_left"]
+    out["radius_scale_right"] = kr0 * fine["radius_scale_right"]
+    # the graph's sigma assumes white GPS errors; the slow wander of the fixes (gps_wander_m) bounds what a drive
+    # of this length can tell about the scale, whatever the estimator
+    distance = float(np.sum(np.abs(np.diff(0.5 * (od.s_left_m + od.s_right_m)))))
+    wander = _opt(cfg, "gps_wander_m") * math.sqrt(2.0) / max(distance, 1.0)
+    out["sigma_radius_scale_left"] = math.hypot(kl0 * fine["sigma_radius_scale_left"], wander)
+    out["sigma_radius_scale_right"] = math.hypot(kr0 * fine["sigma_radius_scale_right"], wander)
+    b_nom = float(track_width_m)
+    out["reliable"] = bool(out["sigma_radius_scale_left"] < 0.005 and out["sigma_radius_scale_right"] < 0.005
+                           and fine["sigma_track_width_m"] < 0.03 * b_nom)
+    out["applied"] = out["reliable"] and bool(cfg.calibrate)
+    out["coarse"] = {k: coarse[k] for k in ("radius_scale_left", "radius_scale_right", "track_width_m", "ok")}
+    out["solve_s"] = time.perf_counter() - t_start
+    out["distance_m"] = distance
+    return out
+
+
+def _calibrate_graph(od: _OdomArrays, gt: F64, ge: F64, gn: F64, gh: F64, gf: F64 | None, ht: F64, hy: F64,
+                     cfg: FusionConfig, track_width_m: float) -> dict[str, Any]:
+    t_start = time.perf_counter()
+    b_nom = float(track_width_m)
+    fusion, _ = _run_online(od, gt, ge, gn, gh, gf, ht, hy, cfg, b_nom, keep_history=True)
+    states = fusion.history
+    base_out: dict[str, Any] = {"radius_scale_left": 1.0, "radius_scale_right": 1.0, "track_width_m": b_nom,
+                                "sigma_radius_scale_left": math.inf, "sigma_radius_scale_right": math.inf,
+                                "sigma_track_width_m": math.inf, "reliable": False, "applied": False}
+    if len(states) < 20 or fusion._origin is None:
+        return base_out | {"reason": "too few fixes"}
+    _fill_estimates(fusion)
+    nominal = np.array([1.0, 1.0, b_nom])
+    estimate = nominal.copy()
+    # the systematic odometry errors are variables here: the factors carry the random part only
+    calib_frac = _opt(cfg, "calib_odom_noise_frac")
+    calib_yaw = _opt(cfg, "calib_odom_noise_yaw_rad_rtm")
+    h_step = np.array([1e-4, 1e-4, 1e-4 * b_nom])
+    accepted: set[int] = set()
+    result = None
+    graph = None
+    for _outer in range(2):
+        values = gtsam.Values()
+        base = gtsam.NonlinearFactorGraph()
+        for st in states:
+            values.insert(X(st.k), _pose(_est(st)) if result is None else result.atPose2(X(st.k)))
+        values.insert(C(0), estimate.copy() if result is None else result.atVector(C(0)))
+        c0 = estimate.copy()
+        base.add(gtsam.PriorFactorVector(C(0), nominal, gtsam.noiseModel.Diagonal.Sigmas(
+            np.array([0.1, 0.1, 0.2 * b_nom]))))
+        base.add(gtsam.PriorFactorPose2(X(states[0].k), _pose(_est(states[0])),
+                                        gtsam.noiseModel.Diagonal.Sigmas(np.array([100.0, 100.0, math.pi]))))
+        for st in states[1:]:
+            assert st.seg is not None and st.inc is not None and st.inc_cov is not None
+            ts_, xs_, ys_, yaws_, sls, srs = st.seg
+            dsl, dsr = np.diff(sls), np.diff(srs)
+            if len(dsl) == 0:
+                dsl = dsr = np.zeros(1)
+            e_nom = gtsam.Pose2(*_eq16_end(dsl, dsr, *nominal))
+            e_c0 = gtsam.Pose2(*_eq16_end(dsl, dsr, *c0))
+            meas = st.inc.compose(e_nom.between(e_c0))  # DR increment re-linearised at c0
+            jac = np.zeros((3, 3))
+            for i in range(3):
+                cp, cm = c0.copy(), c0.copy()
+                cp[i] += h_step[i]
+                cm[i] -= h_step[i]
+                ep = gtsam.Pose2(*_eq16_end(dsl, dsr, *cp))
+                em = gtsam.Pose2(*_eq16_end(dsl, dsr, *cm))
+                jac[:, i] = (gtsam.Pose2.Logmap(e_c0.between(ep)) - gtsam.Pose2.Logmap(e_c0.between(em))) / (
+                    2.0 * h_step[i])
+            _, cov = _preintegrate(ts_, xs_, ys_, yaws_, cfg, calib_frac, calib_yaw)
+            base.add(gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(cov), [X(st.k - 1), X(st.k),
+                                        C(0)], _calib_between_error(meas, jac, c0)))
+        base.push_back(_heading_graph(states, cfg, values, lambda st: int(X(st.k))))
+        result, accepted = _solve_gated(base, values, states, cfg, lambda st: int(X(st.k)))
+        graph = gtsam.NonlinearFactorGraph()
+        graph.push_back(base)
+        graph.push_back(_gps_graph(states, cfg, lambda st: int(X(st.k)), accepted))
+        estimate = np.asarray(result.atVector(C(0)))
+    assert result is not None and graph is not None
+    try:
+        cov = gtsam.Marginals(graph, result).marginalCovariance(C(0))
+        sig = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    except RuntimeError:
+        sig = np.full(3, math.inf)
+    distance = float(np.sum(np.abs(np.diff(0.5 * (od.s_left_m + od.s_right_m)))))
+    reliable = bool(sig[0] < 0.005 and sig[1] < 0.005 and sig[2] < 0.03 * b_nom)
+    return {
+        "radius_scale_left": float(estimate[0]),
+        "radius_scale_right": float(estimate[1]),
+        "track_width_m": float(estimate[2]),
+        "sigma_radius_scale_left": float(sig[0]),
+        "sigma_radius_scale_right": float(sig[1]),
+        "sigma_track_width_m": float(sig[2]),
+        "distance_m": distance,
+        "fixes_used": len(accepted),
+        "reliable": reliable,
+        "applied": reliable and cfg.calibrate,
+        "reintegration": "speedcore.DeadReckoning" if _DeadReckoning is not None else "numpy eq. 16",
+        "solve_s": time.perf_counter() - t_start,
+    }

@@ -1,0 +1,179 @@
+"""The daemon's Zenoh side: session from the gateway config, JSON publishers, liveliness token, state queryable.
+
+Key space (docs/zenoh.md): under ``<prefix>`` (default ``vehicle/<name>``) the telemetry keys
+``wheels/left/speed``, ``wheels/right/speed``, ``odometry``, ``pose``, ``gps``, ``heading``, ``diagnostics``;
+the liveliness token ``<prefix>/alive`` while the daemon runs; the queryable ``<prefix>/state`` that answers the
+latest payload of every key. Payloads are JSON (``Encoding.APPLICATION_JSON``), one message per output sample.
+
+Telemetry publishers use ``CongestionControl.DROP``: a slow or absent subscriber loses messages instead of
+blocking the pipeline. Zenoh waits ``wait_before_drop`` before dropping into a full queue (1 ms by default); the
+daemon lowers it to ``[zenoh] drop_wait_us`` so that a stuck subscriber costs the pipeline almost nothing.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from typing import Any
+
+import zenoh
+
+from .config import ZenohConfig
+
+log = logging.getLogger("inertial_gateway.zenoh")
+
+TELEMETRY_KEYS = (
+    "wheels/left/speed",
+    "wheels/right/speed",
+    "odometry",
+    "pose",
+    "gps",
+    "heading",
+    "diagnostics",
+)
+ALIVE_KEY = "alive"
+STATE_KEY = "state"
+
+_DEFAULTS = ZenohConfig()
+
+
+def dumps(payload: dict[str, Any]) -> str:
+    """The one JSON serialisation of payloads (compact, no NaN: payloads are made JSON-safe before)."""
+    return json.dumps(payload, separators=(",", ":"), allow_nan=False)
+
+
+def build_zenoh_config(zc: ZenohConfig) -> zenoh.Config:
+    """A `zenoh.Config` from the ``[zenoh]`` section.
+
+    Without ``config_file`` every key is applied. With a Zenoh JSON5 ``config_file``, the file is the base and the
+    gateway keys override it only where they differ from their defaults (so a file that sets its own listen
+    endpoints is not overridden by the default ``tcp/0.0.0.0:7447``).
+    """
+    if zc.config_file:
+        conf = zenoh.Config.from_file(zc.config_file)
+
+        def wanted(name: str) -> bool:
+            return bool(getattr(zc, name) != getattr(_DEFAULTS, name))
+    else:
+        conf = zenoh.Config()
+
+        def wanted(name: str) -> bool:
+            return True
+
+    if wanted("mode"):
+        conf.insert_json5("mode", json.dumps(zc.mode))
+    # a client does not listen; only pass listen endpoints to a client when given explicitly
+    if wanted("listen") and (zc.mode != "client" or zc.listen != _DEFAULTS.listen):
+        conf.insert_json5("listen/endpoints", json.dumps(list(zc.listen)))
+    if wanted("connect"):
+        conf.insert_json5("connect/endpoints", json.dumps(list(zc.connect)))
+    if wanted("multicast_scouting"):
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(zc.multicast_scouting))
+    if wanted("drop_wait_us"):
+        conf.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop", str(zc.drop_wait_us))
+    return conf
+
+
+class ZenohOutput:
+    """Publishes the daemon's outputs under one prefix and answers ``<prefix>/state``.
+
+    ``put(suffix, payload)`` serialises once, publishes on a publisher declared for that key (DROP congestion
+    control, JSON encoding) and keeps the payload as the latest of its key for the state queryable.
+    """
+
+    def __init__(self, zc: ZenohConfig, prefix: str, session: zenoh.Session | None = None) -> None:
+        self.prefix = prefix.rstrip("/")
+        self._own_session = session is None
+        self.session = session if session is not None else zenoh.open(build_zenoh_config(zc))
+        self._express = zc.express
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._latest: dict[str, dict[str, Any]] = {}
+        self._lock = threading.Lock()
+        self.puts = 0
+        self.put_errors = 0
+        self.bytes = 0
+        self.queries = 0
+        self.put_max_s = 0.0
+        self.put_total_s = 0.0
+        for suffix in TELEMETRY_KEYS:
+            self._publisher(suffix)
+        self.token = self.session.liveliness().declare_token(f"{self.prefix}/{ALIVE_KEY}")
+        self.queryable = self.session.declare_queryable(f"{self.prefix}/{STATE_KEY}", self._on_query)
+
+    def _publisher(self, suffix: str) -> zenoh.Publisher:
+        pub = self._publishers.get(suffix)
+        if pub is None:
+            pub = self.session.declare_publisher(
+                f"{self.prefix}/{suffix}",
+                encoding=zenoh.Encoding.APPLICATION_JSON,
+                congestion_control=zenoh.CongestionControl.DROP,
+                express=self._express,
+            )
+            self._publishers[suffix] = pub
+        return pub
+
+    def put(self, suffix: str, payload: dict[str, Any]) -> None:
+        """Publish one payload on ``<prefix>/<suffix>``; never raises (errors are counted and logged)."""
+        text = dumps(payload)
+        t0 = time.perf_counter()
+        try:
+            self._publisher(suffix).put(text)
+        except zenoh.ZError as exc:  # the session is closing, or a key is invalid
+            self.put_errors += 1
+            if self.put_errors <= 10:
+                log.warning("zenoh put failed", extra={"key": suffix, "error": str(exc)})
+            return
+        dt = time.perf_counter() - t0
+        self.put_total_s += dt
+        self.put_max_s = max(self.put_max_s, dt)
+        self.puts += 1
+        self.bytes += len(text)
+        with self._lock:
+            self._latest[suffix] = payload
+
+    def latest(self) -> dict[str, dict[str, Any]]:
+        """A copy of the latest payload of every key published so far."""
+        with self._lock:
+            return dict(self._latest)
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        """Answer ``<prefix>/state[?keys=gps,pose]`` with ``{"prefix", "keys": {suffix: payload}}``."""
+        self.queries += 1
+        latest = self.latest()
+        wanted = query.parameters.get("keys")
+        if wanted:
+            names = {k.strip() for k in wanted.split(",")}
+            latest = {k: v for k, v in latest.items() if k in names}
+        body = dumps({"prefix": self.prefix, "keys": latest})
+        try:
+            query.reply(f"{self.prefix}/{STATE_KEY}", body, encoding=zenoh.Encoding.APPLICATION_JSON)
+        except zenoh.ZError as exc:
+            log.warning("state reply failed", extra={"error": str(exc)})
+
+    def stats(self, reset_max: bool = True) -> dict[str, Any]:
+        """Publication counters; ``put_max_ms`` is the slowest put since the previous call (a congested link)."""
+        out = {
+            "puts": self.puts,
+            "put_errors": self.put_errors,
+            "bytes": self.bytes,
+            "queries": self.queries,
+            "put_max_ms": self.put_max_s * 1e3,
+            "put_mean_us": 1e6 * self.put_total_s / self.puts if self.puts else None,
+        }
+        if reset_max:
+            self.put_max_s = 0.0
+        return out
+
+    def close(self) -> None:
+        """Undeclare the token (subscribers see it go), the queryable and the publishers; close the session."""
+        entities: list[Any] = [self.token, self.queryable, *self._publishers.values()]
+        for obj in entities:
+            try:
+                obj.undeclare()
+            except zenoh.ZError:
+                pass
+        self._publishers.clear()
+        if self._own_session:
+            self.session.close()

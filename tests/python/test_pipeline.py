@@ -1,0 +1,312 @@
+"""The estimation pipeline (pipeline.py) on the real speedcore estimators: chunking invariance, standstill bias
+initialisation, both rate filters, the output grid, radio gaps, and the sample rate taken from the data.
+
+Drives: the real WID trial-10 drive (120 Hz), seeded simulated drives (sim.simulate, 1660 Hz, with radio losses),
+and small synthetic wheels generated here where a test needs a bias or a gap it controls exactly."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from inertial_gateway import sim
+from inertial_gateway.config import FilterConfig, VehicleConfig, WheelConfig
+from inertial_gateway.drive import read_imu
+from inertial_gateway.pipeline import (
+    GAP_BRIDGE_S,
+    OdometryOutput,
+    OdometryPipeline,
+    SpeedBatch,
+    WheelPipeline,
+)
+
+RADIUS_M = 0.1651
+
+
+@pytest.fixture(scope="module")
+def short_sim() -> sim.Drive:
+    """The quick simulated Husky drive at the paper's 1660 Hz, with packet losses and timestamp jitter."""
+    return sim.simulate("short", seed=5, rate_hz=1660.0, keep_components=False)
+
+
+def _synthetic_wheel(
+    rate_hz: float,
+    segments: list[tuple[float, float, tuple[float, float, float]]],
+    axle_axis: str = "+z",
+    noise_rad_s: float = 0.005,
+    seed: int = 0,
+    t0: float = 100.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A rim gyro through segments of (duration_s, wheel rate rad/s, 3-axis bias rad/s); ramps of 0.5 s between
+    rates. Returns t, gyro (N, 3), true wheel rate (N)."""
+    rng = np.random.default_rng(seed)
+    n_total = round(sum(d for d, _, _ in segments) * rate_hz)
+    t_rel = np.arange(n_total) / rate_hz
+    omega = np.zeros(n_total)
+    bias = np.zeros((n_total, 3))
+    start = 0.0
+    prev = segments[0][1]
+    for dur, w, b in segments:
+        sel = (t_rel >= start) & (t_rel < start + dur)
+        ramp = np.clip((t_rel[sel] - start) / 0.5, 0.0, 1.0)
+        omega[sel] = prev + (w - prev) * ramp
+        bias[sel] = b
+        prev = w
+        start += dur
+    k = "xyz".index(axle_axis[1])
+    sign = -1.0 if axle_axis[0] == "-" else 1.0
+    g = bias + noise_rad_s * rng.standard_normal((n_total, 3))
+    g[:, k] += sign * omega
+    return t0 + t_rel, g, omega
+
+
+def _assert_outputs_equal(a: OdometryOutput, b: OdometryOutput) -> None:
+    for w in ("left", "right"):
+        for f in ("t", "omega_rad_s", "bias_rad_s", "speed_m_s"):
+            x, y = getattr(a.speeds[w], f), getattr(b.speeds[w], f)
+            assert x.shape == y.shape and np.array_equal(x, y), (w, f)
+    for f in dataclasses.fields(a.odom):
+        x, y = getattr(a.odom, f.name), getattr(b.odom, f.name)
+        assert x.shape == y.shape and np.array_equal(x, y), f.name
+
+
+def _feed_chunks(pipe: OdometryPipeline, t: np.ndarray, w: np.ndarray, g: np.ndarray, sizes: list[int]) -> OdometryOutput:
+    outs, i = [], 0
+    for s in sizes:
+        outs.append(pipe.feed(t[i : i + s], w[i : i + s], g[i : i + s]))
+        i += s
+    assert i >= len(t)
+    return OdometryOutput.concat(outs)
+
+
+# ---------------------------------------------------------------------------------------------- chunking
+
+
+@pytest.mark.parametrize("kind", ["kf", "rls"])
+def test_one_feed_and_random_chunks_give_identical_arrays_real_drive(real_drive: Path, kind: str) -> None:
+    from inertial_gateway.config import load_vehicle
+
+    imu = read_imu(real_drive / "imu.csv")
+    vehicle = load_vehicle(real_drive / "vehicle.toml")
+    filt = FilterConfig(kind=kind)
+    rates = imu.sample_rate_hz()
+    one = OdometryPipeline(vehicle, filt, rates)
+    a = one.feed(imu.t, imu.wheel, imu.gyro_rad_s)
+    rng = np.random.default_rng(1)
+    sizes = list(rng.integers(1, 400, size=len(imu) // 100 + 10))
+    sizes += [len(imu)]
+    many = OdometryPipeline(vehicle, filt, rates)
+    b = _feed_chunks(many, imu.t, imu.wheel, imu.gyro_rad_s, sizes)
+    assert len(a.odom) > 11000 and len(a.speeds["left"]) > 11000
+    _assert_outputs_equal(a, b)
+    assert one.diagnostics() == many.diagnostics()
+    # the drive has standstills: the bias was initialised on both wheels
+    assert all(one.diagnostics()["wheels"][w]["bias_reseeds"] >= 1 for w in ("left", "right"))
+
+
+def test_one_feed_and_random_chunks_give_identical_arrays_simulated(short_sim: sim.Drive) -> None:
+    imu = short_sim.imu
+    filt = FilterConfig()
+    one = OdometryPipeline(short_sim.vehicle, filt, short_sim.rate_hz)
+    a = one.feed(imu.t, imu.wheel, imu.gyro_rad_s)
+    rng = np.random.default_rng(2)
+    # mostly small chunks (as the daemon's serial reads), some single samples, some large
+    sizes = list(rng.choice([1, 3, 8, 37, 250, 5000], size=4000, p=[0.1, 0.2, 0.3, 0.2, 0.15, 0.05]))
+    sizes += [len(imu.t)]
+    many = OdometryPipeline(short_sim.vehicle, filt, short_sim.rate_hz)
+    b = _feed_chunks(many, imu.t, imu.wheel, imu.gyro_rad_s, sizes)
+    _assert_outputs_equal(a, b)
+    assert one.diagnostics() == many.diagnostics()
+    assert one.diagnostics()["wheels"]["left"]["gaps"] > 0  # the simulated radio lost packets
+
+
+# ---------------------------------------------------------------------------------------------- standstill
+
+
+def test_standstill_initialises_and_reseeds_the_bias_and_cruising_is_not_standstill() -> None:
+    rate = 1660.0
+    b1 = (0.012, -0.03, 0.15)  # axle (z) bias 0.15 rad/s = 8.6 deg/s, a large MEMS zero-rate offset
+    b2 = (0.010, -0.02, 0.11)  # the bias moved while driving: the second stop must pick it up
+    segs = [(4.0, 0.0, b1), (6.0, 12.0, b1), (4.0, 0.0, b2), (6.0, 12.0, b2)]
+    t, g, _ = _synthetic_wheel(rate, segs, axle_axis="+z")
+    wheel = WheelConfig(radius_m=RADIUS_M, axle_axis="+z")
+    wp = WheelPipeline("left", wheel, FilterConfig(), rate)
+    out = wp.feed(t, g)
+    d = wp.diagnostics()
+    reseeds = d["bias_reseed_list"]
+    assert len(reseeds) == 2, reseeds
+    # re-seeded when each standstill ended, with the bias of that standstill
+    assert abs(reseeds[0][0] - (t[0] + 4.0)) < 0.1 and abs(reseeds[1][0] - (t[0] + 14.0)) < 0.1
+    assert abs(reseeds[0][1] - 0.15) < 1e-3
+    assert abs(reseeds[1][1] - 0.11) < 1e-3
+    rel = out.t - t[0]
+    # standing: zero speed (after the 1 s detection window), the bias output is the standstill estimate
+    # standing from the start (seen after 0.1 s) and from 10.5 s (seen once the 1 s window is quiet)
+    still = ((rel > 0.11) & (rel < 3.9)) | ((rel > 11.55) & (rel < 13.9))
+    assert np.all(out.speed_m_s[still] == 0.0)
+    assert np.all(np.abs(out.bias_rad_s[(rel > 2.0) & (rel < 3.9)] - 0.15) < 2e-3)
+    # cruising at a constant 12 rad/s is quiet too but far from the bias: not standstill
+    assert 6.0 < d["standstill_s"] < 6.8  # (4 - 0.1 s) + (4 - 0.5 s ramp - 1 s window)
+    for a, b in ((5.0, 9.9), (15.0, 19.9)):
+        cruise = (rel > a) & (rel < b)
+        assert abs(np.mean(out.speed_m_s[cruise]) / (12.0 * RADIUS_M) - 1.0) < 1e-3
+    # after the second stop the rate filter uses the new bias: an old one would read 0.04 rad/s too fast
+    assert np.all(np.abs(out.bias_rad_s[(rel > 15.0) & (rel < 19.9)] - 0.11) < 2e-3)
+
+
+def test_a_stop_shorter_than_bias_init_min_s_does_not_reseed() -> None:
+    rate = 1660.0
+    b = (0.0, 0.0, 0.05)
+    segs = [(4.0, 0.0, b), (3.0, 10.0, b), (1.5, 0.0, b), (3.0, 10.0, b)]
+    t, g, _ = _synthetic_wheel(rate, segs)
+    wp = WheelPipeline("left", WheelConfig(radius_m=RADIUS_M, axle_axis="+z"), FilterConfig(), rate)
+    wp.feed(t, g)
+    assert wp.diagnostics()["bias_reseeds"] == 1
+
+
+# ---------------------------------------------------------------------------------------------- filters
+
+
+def test_kf_and_rls_both_track_the_simulated_wheel_speeds(short_sim: sim.Drive) -> None:
+    imu = short_sim.imu
+    got = {}
+    for kind in ("kf", "rls"):
+        pipe = OdometryPipeline(short_sim.vehicle, FilterConfig(kind=kind), short_sim.rate_hz)
+        out = pipe.feed(imu.t, imu.wheel, imu.gyro_rad_s)
+        for w, v_true in (("left", short_sim.truth_v_left), ("right", short_sim.truth_v_right)):
+            b = out.speeds[w]
+            vt = np.interp(b.t, short_sim.truth_t, v_true)
+            moving = vt > 0.1
+            rmse = float(np.sqrt(np.mean((b.speed_m_s - vt) ** 2)))
+            mean_speed = float(vt[moving].mean())
+            got[(kind, w)] = (rmse, b.speed_m_s)
+            # measured: KF 0.2 %, RLS (forgetting 0.99: 60 ms memory) 0.3 % of the mean speed
+            assert rmse < 0.006 * mean_speed, (kind, w, rmse)
+    assert not np.array_equal(got[("kf", "left")][1], got[("rls", "left")][1])
+
+
+# ---------------------------------------------------------------------------------------------- grid and rate
+
+
+@pytest.mark.parametrize("rate_hz,out_hz", [(120.0, 100.0), (1660.0, 100.0), (208.0, 250.0)])
+def test_outputs_sit_on_multiples_of_the_output_period_whatever_the_sample_rate(rate_hz: float, out_hz: float) -> None:
+    segs = [(3.0, 0.0, (0.0, 0.0, 0.01)), (5.0, 8.0, (0.0, 0.0, 0.01))]
+    t_l, g_l, _ = _synthetic_wheel(rate_hz, segs, "+z", seed=1, t0=1000.0037)
+    t_r, g_r, _ = _synthetic_wheel(rate_hz, segs, "-z", seed=2, t0=1000.0041)
+    t = np.concatenate([t_l, t_r])
+    w = np.concatenate([np.zeros(t_l.size, np.uint8), np.ones(t_r.size, np.uint8)])
+    g = np.concatenate([g_l, g_r])
+    order = np.argsort(t, kind="stable")
+    vehicle = VehicleConfig(track_width_m=0.555, left=WheelConfig(RADIUS_M, "+z", 0), right=WheelConfig(RADIUS_M, "-z", 1))
+    pipe = OdometryPipeline(vehicle, FilterConfig(output_rate_hz=out_hz), rate_hz)
+    out = pipe.feed(t[order], w[order], g[order])
+    for series in (out.speeds["left"].t, out.speeds["right"].t, out.odom.t):
+        j = np.rint(series * out_hz)
+        assert np.array_equal(series, j / out_hz)
+        assert np.all(np.diff(j) == 1)
+        assert series[0] >= 1000.0037 and series[-1] <= t.max()
+    # speed = omega * radius, and cruising reads 8 rad/s
+    b = out.speeds["left"]
+    assert np.allclose(b.speed_m_s, b.omega_rad_s * RADIUS_M, rtol=0, atol=1e-12)
+    cruise = b.t > 1000.0037 + 4.0
+    assert abs(np.mean(b.omega_rad_s[cruise]) - 8.0) < 0.02
+    assert abs(pipe.diagnostics()["wheels"]["left"]["measured_rate_hz"] - rate_hz) < 0.01 * rate_hz
+
+
+# ---------------------------------------------------------------------------------------------- gaps
+
+
+def _drop(imu: sim.ImuTable, wheel: int, t0: float, t1: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    keep = ~((imu.wheel == wheel) & (imu.t > t0) & (imu.t < t1))
+    return imu.t[keep], imu.wheel[keep], imu.gyro_rad_s[keep]
+
+
+def test_a_long_radio_gap_is_reported_and_holds_distance_without_inventing_a_turn(short_sim: sim.Drive) -> None:
+    imu = short_sim.imu
+    t_gap = (6.5, 8.0)  # 1.5 s without the left wheel, driving straight at 1.8 m/s
+    t, w, g = _drop(imu, 0, *t_gap)
+    pipe = OdometryPipeline(short_sim.vehicle, FilterConfig(), short_sim.rate_hz)
+    out = pipe.feed(t, w, g)
+    d = pipe.diagnostics()
+    left = d["wheels"]["left"]
+    assert left["long_gaps"] == 1 and d["wheels"]["right"]["long_gaps"] == 0
+    (g0, g1), = left["long_gap_list"]
+    assert t_gap[0] - 0.01 < g0 <= t_gap[0] and t_gap[1] <= g1 < t_gap[1] + 0.01
+    # no speed output inside the gap, outputs on both sides
+    sl = out.speeds["left"].t
+    assert not np.any((sl > t_gap[0] + 0.01) & (sl < t_gap[1] - 0.01))
+    assert np.any(sl < t_gap[0]) and np.any(sl > t_gap[1])
+    od = out.odom
+    assert np.all(np.diff(np.rint(od.t * 100)) == 1)  # the odometry grid continues through the gap
+    inside = (od.t > g0 + 0.02) & (od.t < g1 - 0.02)
+    assert np.ptp(od.s_left_m[inside]) == 0.0  # the left wheel's distance is held
+    assert np.ptp(od.s_right_m[inside]) > 1.0  # the right wheel kept measuring
+    assert np.ptp(od.x_m[inside]) == 0.0 and np.ptp(od.yaw_enu[inside]) == 0.0  # pose held, no invented turn
+    assert d["odometry"]["frozen_steps"] >= int((g1 - g0) * 100) - 1
+    # the heading after the gap is that without the gap (holding one wheel while the other rolls 2.7 m would have
+    # turned the track by 2.7 / 0.555 rad); the position lags by the distance driven in the gap
+    ref = OdometryPipeline(short_sim.vehicle, FilterConfig(), short_sim.rate_hz).feed(imu.t, imu.wheel, imu.gyro_rad_s)
+    k = int(np.searchsorted(od.t, 9.0))
+    assert ref.odom.t[k] == od.t[k]
+    assert abs(od.yaw_enu[k] - ref.odom.yaw_enu[k]) < 0.01
+    lag = math.hypot(ref.odom.x_m[k] - od.x_m[k], ref.odom.y_m[k] - od.y_m[k])
+    assert 2.4 < lag < 3.0
+
+
+def test_short_gaps_are_bridged_and_counted(short_sim: sim.Drive) -> None:
+    imu = short_sim.imu
+    t, w, g = _drop(imu, 1, 10.0, 10.0 + 0.8 * GAP_BRIDGE_S)
+    pipe = OdometryPipeline(short_sim.vehicle, FilterConfig(), short_sim.rate_hz)
+    out = pipe.feed(t, w, g)
+    right = pipe.diagnostics()["wheels"]["right"]
+    assert right["long_gaps"] == 0
+    base = OdometryPipeline(short_sim.vehicle, FilterConfig(), short_sim.rate_hz)
+    base.feed(imu.t, imu.wheel, imu.gyro_rad_s)
+    assert right["gap_lost_s"] - base.diagnostics()["wheels"]["right"]["gap_lost_s"] > 0.7 * GAP_BRIDGE_S
+    rt = out.speeds["right"].t
+    assert np.any((rt > 10.05) & (rt < 10.0 + 0.8 * GAP_BRIDGE_S - 0.05))  # bridged: outputs inside the gap
+
+
+def test_a_silent_wheel_does_not_stall_the_odometry(short_sim: sim.Drive) -> None:
+    imu = short_sim.imu
+    t, w, g = _drop(imu, 1, 20.0, 1e9)  # the right node dies at 20 s
+    pipe = OdometryPipeline(short_sim.vehicle, FilterConfig(), short_sim.rate_hz)
+    out = pipe.feed(t, w, g)
+    t_left_end = t[w == 0][-1]
+    assert out.odom.t[-1] > t_left_end - 1.1  # advanced to within SILENT_WHEEL_S of the live wheel
+    assert pipe.diagnostics()["odometry"]["held_outputs"]["right"] > 0
+    after = out.odom.t > 20.05
+    assert np.ptp(out.odom.x_m[after]) == 0.0  # pose held
+
+
+def test_non_increasing_samples_are_dropped_and_counted() -> None:
+    segs = [(3.0, 0.0, (0.0, 0.0, 0.02)), (3.0, 5.0, (0.0, 0.0, 0.02))]
+    t, g, _ = _synthetic_wheel(400.0, segs)
+    t_bad = t.copy()
+    t_bad[500] = t_bad[499]  # duplicate
+    t_bad[900] = t_bad[850]  # backwards
+    wheel = WheelConfig(radius_m=RADIUS_M, axle_axis="+z")
+    a = WheelPipeline("left", wheel, FilterConfig(), 400.0)
+    out_a = a.feed(t_bad, g)
+    keep = np.ones(t.size, bool)
+    keep[[500, 900]] = False
+    b = WheelPipeline("left", wheel, FilterConfig(), 400.0)
+    out_b = b.feed(t[keep], g[keep])
+    assert a.diagnostics()["dropped_non_increasing"] == 2
+    assert np.array_equal(out_a.speed_m_s, out_b.speed_m_s) and np.array_equal(out_a.t, out_b.t)
+
+
+def test_bad_input_is_refused() -> None:
+    pipe = OdometryPipeline(VehicleConfig(), FilterConfig(), 1660.0)
+    with pytest.raises(ValueError, match="wheel_index"):
+        pipe.feed(np.array([1.0]), np.array([2]), np.zeros((1, 3)))
+    with pytest.raises(ValueError, match="length"):
+        pipe.feed(np.array([1.0, 2.0]), np.array([0]), np.zeros((1, 3)))
+    with pytest.raises(ValueError, match="sample_rate_hz"):
+        WheelPipeline("left", WheelConfig(), FilterConfig(), 0.0)
+    assert len(SpeedBatch.empty("left")) == 0
+    assert math.isfinite(pipe.diagnostics()["odometry"]["track_width_m"])
