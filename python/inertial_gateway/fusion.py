@@ -8,7 +8,14 @@ The graph (eq. 15: the MAP estimate maximises the product of the factors):
 - `gtsam.BetweenFactorPose2` between successive states: the increment of the dead-reckoning poses of eq. 16
   (``Pose2.between``). Online, the 100 Hz increments between two fixes are pre-integrated into one factor per fix
   (increment composed, covariance propagated through the adjoints), so the graph grows at GPS rate.
-- `gtsam.PoseTranslationPrior2D` on the state at each accepted fix (position only), robust (Huber or Cauchy).
+- GPS at each accepted fix, robust (Huber or Cauchy): with the wander state (``gps_bias`` > 0; off by default for now) a
+  `gtsam.CustomFactor` ``t(X(k)) + G(k) - z`` (Jacobians ``[R 0]`` and ``I``), ``G(k)`` a Point2 GPS wander
+  (slow multipath / atmosphere error) per fix state, a first-order Gauss-Markov chain
+  ``G(k) = phi G(k-1) + w``, ``phi = exp(-dt / gps_wander_tau_s)``, ``var(w) = gps_wander_m^2 (1 - phi^2)``
+  per axis, stationary prior ``N(0, gps_wander_m^2)`` on the first; the white part of the fix error is then
+  ``sqrt(sigma^2 - gps_wander_m^2)``. Without it (``gps_bias = 0``) a `gtsam.PoseTranslationPrior2D`
+  (position only, the GPS error treated as white). The mean of the wander over a drive is not observable (a
+  drive of a few correlation times keeps an offset of order ``gps_wander_m`` whatever the estimator).
 - Compass: a `gtsam.CustomFactor` ``wrap(theta(X(k)) + b(B(j)) - z)`` on the rotation, ``B(j)`` a `gtsam.Rot2`
   compass offset (misalignment, magnetic disturbance: about +43 deg on the real WID drive) at heading nodes (one
   per ``heading_dt_s``; the compass samples since the previous node are averaged after removing the DR yaw change,
@@ -48,7 +55,8 @@ per iteration as soon as the graph holds a Python CustomFactor.
 
 Proposed `FusionConfig` keys, read with getattr (defaults in `_DEFAULTS`): heading_dt_s,
 heading_offset_rw_deg_rthz, init_yaw_sigma_rad, init_buffer_s, gate_reset_s, max_extrapolation_s,
-odom_noise_yaw_rad_rtm, calib_odom_noise_frac, calib_odom_noise_yaw_rad_rtm, gps_wander_m.
+odom_noise_yaw_rad_rtm, calib_odom_noise_frac, calib_odom_noise_yaw_rad_rtm, gps_wander_m, gps_wander_tau_s,
+gps_bias.
 """
 
 from __future__ import annotations
@@ -63,7 +71,7 @@ from typing import Any
 import gtsam
 import numpy as np
 import numpy.typing as npt
-from gtsam.symbol_shorthand import B, C, X
+from gtsam.symbol_shorthand import B, C, G, X
 
 from .config import FusionConfig
 
@@ -92,8 +100,13 @@ _DEFAULTS: dict[str, float] = {
     # odometry noise in the calibration graph, where the systematic errors (scales, track) are variables
     "calib_odom_noise_frac": 0.005,
     "calib_odom_noise_yaw_rad_rtm": 0.001,
-    # slow GPS error (multipath, atmosphere) that the graph models as white: bounds the calibration's sigma
+    # slow GPS error (multipath, atmosphere): per axis, first-order Gauss-Markov with correlation time
+    # gps_wander_tau_s. A Point2 bias state G(k) per fix carries it (gps_bias > 0); it also bounds the
+    # calibration's sigma
     "gps_wander_m": 2.0,
+    "gps_wander_tau_s": 60.0,
+    # > 0: GPS factors measure position + the wander state G(k); 0 (default for now): position, white GPS
+    "gps_bias": 0.0,
 }
 
 _REJECT_REASONS = ("no_fix", "invalid", "hdop", "out_of_order", "no_odometry", "gate", "init_outlier")
@@ -377,6 +390,74 @@ def _gps_sigma(cfg: FusionConfig, hdop: float | None) -> float:
     return cfg.gps_sigma_m
 
 
+def _bias_on(cfg: FusionConfig) -> bool:
+    return _opt(cfg, "gps_bias") > 0 and _opt(cfg, "gps_wander_m") > 0
+
+
+def _white_sigma(cfg: FusionConfig, total_m: float) -> float:
+    """The white part of a fix's error when the wander is a state: total^2 = white^2 + wander^2 (at least 30 %
+    of the total)."""
+    if not _bias_on(cfg):
+        return total_m
+    w = _opt(cfg, "gps_wander_m")
+    return math.sqrt(max(total_m**2 - w**2, (0.3 * total_m) ** 2))
+
+
+def _gps_bias_error(z: F64) -> Callable[[gtsam.CustomFactor, gtsam.Values, list[F64] | None], F64]:
+    """GPS factor with the wander state: error = t(X) + G - z; Jacobians [R 0] on the Pose2 (translation moves in
+    the body frame), I on the Point2 bias."""
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians: list[F64] | None) -> F64:
+        keys = this.keys()
+        p = values.atPose2(keys[0])
+        b = values.atPoint2(keys[1])
+        if jacobians is not None:
+            c, s = math.cos(p.theta()), math.sin(p.theta())
+            jacobians[0] = np.array([[c, -s, 0.0], [s, c, 0.0]])
+            jacobians[1] = _H_I2
+        return np.array([p.x() + b[0] - z[0], p.y() + b[1] - z[1]])
+
+    return error
+
+
+_H_I2 = np.eye(2)
+
+
+def _gm_phi(cfg: FusionConfig, dt: float) -> float:
+    return math.exp(-max(dt, 0.0) / _opt(cfg, "gps_wander_tau_s"))
+
+
+def _gm_factor(cfg: FusionConfig, k0: int, k1: int, dt: float) -> gtsam.CustomFactor:
+    """First-order Gauss-Markov transition of the GPS wander: G1 = phi G0 + w, phi = exp(-dt / tau),
+    var(w) = wander^2 (1 - phi^2) per axis (the exact discretisation: stationary with std gps_wander_m)."""
+    phi = _gm_phi(cfg, dt)
+    sigma = _opt(cfg, "gps_wander_m") * math.sqrt(max(1.0 - phi * phi, 1e-9))
+    h0 = -phi * np.eye(2)
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians: list[F64] | None) -> F64:
+        keys = this.keys()
+        if jacobians is not None:
+            jacobians[0] = h0
+            jacobians[1] = _H_I2
+        return values.atPoint2(keys[1]) - phi * values.atPoint2(keys[0])
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(2, sigma), [G(k0), G(k1)], error)
+
+
+def _bias_prior(cfg: FusionConfig, k: int, mean: F64 | None = None, sigma: float | None = None) -> gtsam.Factor:
+    s = _opt(cfg, "gps_wander_m") if sigma is None else sigma
+    m = np.zeros(2) if mean is None else mean
+    return gtsam.PriorFactorPoint2(G(k), m, gtsam.noiseModel.Isotropic.Sigma(2, s))
+
+
+def _gps_factor(cfg: FusionConfig, key: int, st: Any) -> gtsam.NonlinearFactor:
+    """The GPS factor of a state: position (white GPS) or position + wander (`_bias_on`)."""
+    if _bias_on(cfg):
+        return gtsam.CustomFactor(_gps_noise(cfg, _white_sigma(cfg, st.gps_sigma)), [key, G(st.k)],
+                                  _gps_bias_error(st.gps))
+    return gtsam.PoseTranslationPrior2D(key, st.gps, _gps_noise(cfg, st.gps_sigma))
+
+
 def _heading_error(z: float) -> Callable[[gtsam.CustomFactor, gtsam.Values, list[F64] | None], F64]:
     """Compass factor error wrap(theta_X + b - z); Jacobians [0 0 1] on the Pose2 and [1] on the Rot2 offset."""
 
@@ -563,6 +644,7 @@ class OnlineFusion:
         self._cov: F64 | None = None  # its body-frame covariance
         self._est_state: _State | None = None
         self._offset: float | None = None  # latest compass offset estimate (rad)
+        self._bias = np.zeros(2)  # latest GPS wander estimate (m, local east/north)
         self._prov: tuple[F64, float] | None = None  # provisional filter: position, variance
         self._last_accept_t: float | None = None
         self._gated_run = 0
@@ -792,6 +874,7 @@ class OnlineFusion:
         thresholds = gtsam.ISAM2ThresholdMap()
         thresholds.insert(("x", np.array([1.0, 1.0, 0.05])))
         thresholds.insert(("b", np.array([0.05])))
+        thresholds.insert(("g", np.array([10.0, 10.0])))  # the GPS wander enters linearly
         params.setRelinearizeThreshold(thresholds)
         if self.backend == "isam2":
             return gtsam.ISAM2(params)
@@ -816,6 +899,8 @@ class OnlineFusion:
         states = list(self._states)
         first = states[0]
         offsets = []
+        bias = _bias_on(cfg)
+        prev_t = first.t
         for st in states:
             x, y, yaw = st.dr[0], st.dr[1], st.dr[2]
             est = np.array([c * x - s * y + tr[0], s * x + c * y + tr[1], yaw + theta])
@@ -823,6 +908,12 @@ class OnlineFusion:
             st.prov = False
             values.insert(X(st.k), gtsam.Pose2(*est))
             stamps[X(st.k)] = st.t
+            if bias:  # the wander chain (eq. of `_gm_factor`), stationary prior on the first
+                values.insert(G(st.k), np.zeros(2))
+                stamps[G(st.k)] = st.t
+                graph.add(_bias_prior(cfg, st.k) if st is first else _gm_factor(cfg, st.k - 1, st.k,
+                                                                                  st.t - prev_t))
+            prev_t = st.t
             if st is first:
                 sig = np.array([2.0 * cfg.gps_sigma_m, 2.0 * cfg.gps_sigma_m, max(3.0 * sigma_rot, 0.05)])
                 graph.add(gtsam.PriorFactorPose2(X(st.k), gtsam.Pose2(*est), gtsam.noiseModel.Diagonal.Sigmas(sig)))
@@ -831,7 +922,7 @@ class OnlineFusion:
                 graph.add(gtsam.BetweenFactorPose2(X(st.k - 1), X(st.k), inc,
                                                    gtsam.noiseModel.Gaussian.Covariance(inc_cov)))
             if st.status == "used":
-                graph.add(gtsam.PoseTranslationPrior2D(X(st.k), st.gps, _gps_noise(cfg, st.gps_sigma)))
+                graph.add(_gps_factor(cfg, X(st.k), st))
                 self._set_status(st, "used")
                 self._last_accept_t = st.t
             elif st.status == "init_outlier":
@@ -897,6 +988,8 @@ class OnlineFusion:
         self._cov = np.asarray(sm.marginalCovariance(X(st.k)))
         self._est_state = st
         st.est = self._est.copy()
+        if _bias_on(self.cfg):
+            self._bias = np.asarray(sm.calculateEstimatePoint2(G(st.k)), dtype=np.float64)
         node = self._smoother_node
         if node is not None and node is st:
             self._offset = sm.calculateEstimateRot2(B(_node(st))).theta()
@@ -926,7 +1019,9 @@ class OnlineFusion:
         inc, inc_cov = _increment(st)
         pred = _pose(self._est).compose(inc)
         pred_cov = _propagate_cov(self._cov, inc, inc_cov)
-        r = st.gps - np.array([pred.x(), pred.y()])
+        bias = _bias_on(cfg)
+        b_pred = _gm_phi(cfg, st.t - prev.t) * self._bias if bias else np.zeros(2)
+        r = st.gps - np.array([pred.x(), pred.y()]) - b_pred
         s = _body_to_world_cov(pred.theta(), pred_cov) + np.eye(2) * st.gps_sigma**2
         d2 = float(r @ np.linalg.solve(s, r))
         accept = d2 <= cfg.gate_sigma**2
@@ -941,8 +1036,12 @@ class OnlineFusion:
         stamps = {X(st.k): st.t}
         graph.add(gtsam.BetweenFactorPose2(X(prev.k), X(st.k), inc, gtsam.noiseModel.Gaussian.Covariance(inc_cov)))
         values.insert(X(st.k), pred)
+        if bias:
+            values.insert(G(st.k), b_pred)
+            stamps[G(st.k)] = st.t
+            graph.add(_gm_factor(cfg, prev.k, st.k, st.t - prev.t))
         if accept:
-            graph.add(gtsam.PoseTranslationPrior2D(X(st.k), st.gps, _gps_noise(cfg, st.gps_sigma)))
+            graph.add(_gps_factor(cfg, X(st.k), st))
             self._set_status(st, "used")
             self._last_accept_t = st.t
             self._gated_run = 0
@@ -1166,7 +1265,21 @@ def _gps_graph(states: Sequence[_State], cfg: FusionConfig, key_of: Callable[[_S
     graph = gtsam.NonlinearFactorGraph()
     for st in states:
         if st.k in accepted:
-            graph.add(gtsam.PoseTranslationPrior2D(key_of(st), st.gps, _gps_noise(cfg, st.gps_sigma)))
+            graph.add(_gps_factor(cfg, key_of(st), st))
+    return graph
+
+
+def _bias_graph(states: Sequence[_State], cfg: FusionConfig, values: gtsam.Values) -> gtsam.NonlinearFactorGraph:
+    """The GPS wander states of the whole drive (when `_bias_on`): G(k) per fix state, a stationary prior on the
+    first, Gauss-Markov transitions between successive ones."""
+    graph = gtsam.NonlinearFactorGraph()
+    if not _bias_on(cfg):
+        return graph
+    prev: _State | None = None
+    for st in states:
+        values.insert(G(st.k), np.zeros(2))
+        graph.add(_bias_prior(cfg, st.k) if prev is None else _gm_factor(cfg, prev.k, st.k, st.t - prev.t))
+        prev = st
     return graph
 
 
@@ -1178,7 +1291,8 @@ def _regate(states: Sequence[_State], result: gtsam.Values, cfg: FusionConfig,
         if st.status not in _CANDIDATE:
             continue
         p = result.atPose2(key_of(st))
-        r = math.hypot(st.gps[0] - p.x(), st.gps[1] - p.y())
+        b = result.atPoint2(G(st.k)) if _bias_on(cfg) else np.zeros(2)
+        r = math.hypot(st.gps[0] - p.x() - b[0], st.gps[1] - p.y() - b[1])
         if r <= cfg.gate_sigma * st.gps_sigma:
             keep.add(st.k)
     return keep
@@ -1290,6 +1404,7 @@ def fuse_batch(odom: Any, gps_t: Any, gps_east_m: Any, gps_north_m: Any, gps_hdo
         return int(X(int(node_of_rec[rec_pos[st.k]])))
 
     base.push_back(_heading_graph(states, cfg, values, key_of))
+    base.push_back(_bias_graph(states, cfg, values))
     result, accepted = _solve_gated(base, values, states, cfg, key_of)
     xs = np.array([result.atPose2(X(i)).x() for i in range(n)])
     ys = np.array([result.atPose2(X(i)).y() for i in range(n)])
@@ -1623,6 +1738,7 @@ def _calibrate_graph(od: _OdomArrays, gt: F64, ge: F64, gn: F64, gh: F64, gf: F6
             base.add(gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(cov), [X(st.k - 1), X(st.k),
                                         C(0)], _calib_between_error(meas, jac, c0)))
         base.push_back(_heading_graph(states, cfg, values, lambda st: int(X(st.k))))
+        base.push_back(_bias_graph(states, cfg, values))
         result, accepted = _solve_gated(base, values, states, cfg, lambda st: int(X(st.k)))
         graph = gtsam.NonlinearFactorGraph()
         graph.push_back(base)
