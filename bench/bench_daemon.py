@@ -3,17 +3,21 @@ subscriber process, and the daemon's CPU use at full rates (2 wheels x 1660 Hz, 
 
 Set-up (all real, all on this machine): a writer process (tests/python/test_daemon_feed.py) writes the receiver
 frames of two wheel nodes (speedcore.FrameEncoder) and NMEA into pseudo-terminals in real time, logging the host
-time just before and just after each frame's os.write; the daemon (``python -m inertial_gateway.daemon``, the
-real pipeline, fusion and recording) reads them with pyserial and publishes over Zenoh on 127.0.0.1; a subscriber
-process (Zenoh client) stamps every sample with time.time() on arrival.
+time just before each frame's os.write; the daemon (``python -m inertial_gateway.daemon``, the real pipeline,
+fusion and recording) reads them with pyserial and publishes over Zenoh on 127.0.0.1; a subscriber process (Zenoh
+client) stamps every sample with time.time() on arrival. Both clocks are the same host CLOCK_REALTIME.
 
-Latency of a speed message: its payload's ``t_host`` is the arrival time of the serial chunk that produced it; the
-last frame written (write started) before that arrival is the frame that completed the chunk, and the latency is
-the subscriber's receive time minus the end of that frame's write. Both clocks are the same host CLOCK_REALTIME.
+Latency of a speed message ("frame"): its payload's ``t_host`` is the arrival time of the serial chunk that
+produced it; the last frame whose write started before that arrival is the frame that completed the chunk, and the
+latency is the subscriber's receive time minus the start of that frame's write (the bytes are in the pty a few us
+later; the end of the write is no reference: a woken reader often preempts the writer inside os.write, so the
+writer's clock after the write can be later than the whole daemon path). "age": receive time minus the end of the
+output's averaging interval (the data's age, including the filling of a 4-sample radio packet).
 
-Beside it, the daemon with ``[zenoh] publish_batch_s = 0.01`` (outputs published in 10 ms batches: fewer
-pipeline calls, up to 10 ms more latency), and the alternative floor: a bare relay process (pyserial read -> Zenoh put of the raw chunk, no decoding
-or estimation) measured the same way, showing what the pty, pyserial, Python and Zenoh cost by themselves.
+Beside it, the daemon with ``[zenoh] publish_batch_s = 0.01`` (outputs published in 10 ms batches: fewer pipeline
+calls, up to 10 ms more latency), and the alternative floor: a bare relay process (pyserial read -> Zenoh put of
+the raw chunk, no decoding or estimation) measured the same way, showing what the pty, pyserial, Python and Zenoh
+cost by themselves.
 
 CPU: user + system time of the daemon process (all its threads) over the measurement window, in percent of one
 core. Targets: p99 latency under 2 ms, CPU under 10 %.
@@ -57,14 +61,15 @@ while True:
     except serial.SerialException:
         time.sleep(0.05)
 while True:
-    d = ser.read(1)
-    if not d:
-        continue
-    n = ser.in_waiting
-    if n:
-        d += ser.read(n)
-    t = time.time()
-    pub.put(json.dumps({"t_host": t, "n": len(d)}))
+    try:
+        d = ser.read(1)
+        n = ser.in_waiting
+        if n:
+            d += ser.read(n)
+    except serial.SerialException:  # the writer closed the pty at the end
+        break
+    if d:
+        pub.put(json.dumps({"t_host": time.time(), "n": len(d)}))
 """
 
 
@@ -122,7 +127,6 @@ def _latencies(
     frames = [json.loads(line) for line in frames_log.read_text().splitlines() if line.startswith("[")]
     frames.sort()
     t_start = np.array([f[0] for f in frames])
-    t_end = np.array([f[1] for f in frames])
     lat, age = [], []
     for line in sub_out.read_text().splitlines():
         try:
@@ -134,7 +138,7 @@ def _latencies(
         p = json.loads(s["p"])
         i = bisect.bisect_right(t_start, p["t_host"]) - 1
         if i >= 0:
-            lat.append(s["tr"] - t_end[i])
+            lat.append(s["tr"] - t_start[i])
         if "t" in p and "speed_m_s" in p:
             age.append(s["tr"] - (p["t"] + 0.5 / OUTPUT_RATE_HZ))
     return np.array(lat), np.array(age)
@@ -259,7 +263,7 @@ def main() -> int:
         f"{'on' if args.record else 'off'}, express {'on' if args.express else 'off'}; load average "
         f"{load[0]:.2f} on {os.cpu_count()} cores (other work on the machine shows in the tails)"
     )
-    print("latency: frame = last byte of the frame that completed the chunk -> subscriber (the issue's measure);")
+    print("latency: frame = write of the frame that completed the chunk -> subscriber (the issue's measure);")
     print("         age = end of the output's averaging interval -> subscriber (includes 4-sample packet filling)")
     print(
         f"{'set-up':<22} {'msgs':>6} {'frame p50':>9} {'p99':>7} {'max':>7} {'age p50':>8} {'p99':>7}"

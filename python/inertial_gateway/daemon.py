@@ -202,11 +202,13 @@ class GatewayCore:
         if self._t_first is None:
             self._t_first = t_host
         cols = self.decoder.feed(data)
+        events = self.decoder.events()
         nodes = cols["node"]
         n = len(nodes)
-        before = {name: w.last_sample_t for name, w in self.wheels.items()}  # for gaps that start before the chunk
+        # last sample times before this chunk, for gaps that start before it
+        before = {name: w.last_sample_t for name, w in self.wheels.items()} if events else {}
         if not n:
-            self._events(t_host, nodes, cols["t_node_s"], np.empty(0), before)
+            self._events(t_host, events, nodes, cols["t_node_s"], np.empty(0), before)
             return []
         t_node = cols["t_node_s"]
         first = int(nodes[0])
@@ -222,7 +224,7 @@ class GatewayCore:
         for node, idx in groups:
             tn = t_node if idx is None else t_node[idx]
             clock = self._clock(node)
-            clock.update(t_host, float(tn.max()))
+            clock.update(t_host, float(tn[-1]))  # the decoder's node times increase per node
             mapped = clock.map_array(tn)
             hit = self._node_wheel.get(node)
             if idx is None:
@@ -240,7 +242,8 @@ class GatewayCore:
             if w.stale:
                 w.stale = False
                 log.info("wheel samples again", extra={"wheel": w.name})
-        self._events(t_host, nodes, t_node, t_s, before)
+        if events:
+            self._events(t_host, events, nodes, t_node, t_s, before)
         gyro = cols["gyro_rad_s"]
         if newest[0] is None and newest[1] is None:
             self.unknown_node_samples += n
@@ -313,9 +316,17 @@ class GatewayCore:
                 return [self._pose_output(t_host, pose, "odometry")]
         return []
 
-    def _events(self, t_host: float, nodes: Any, t_node: Any, t_s: Any, before: dict[str, float | None]) -> None:
+    def _events(
+        self,
+        t_host: float,
+        events: list[dict[str, Any]],
+        nodes: Any,
+        t_node: Any,
+        t_s: Any,
+        before: dict[str, float | None],
+    ) -> None:
         """Decoder events of this chunk: radio gaps (reported with host times), node resets, status packets."""
-        for ev in self.decoder.events():
+        for ev in events:
             kind = ev.get("kind")
             if kind == "receiver_status":
                 self.receiver_status = {k: v for k, v in ev.items() if k != "kind"}
@@ -352,50 +363,52 @@ class GatewayCore:
 
     def _speed_outputs(self, t_host: float, name: str, batch: Any) -> list[Output]:
         w = self.wheels[name]
-        t, omega, bias, speed = (
-            np.asarray(a, dtype=np.float64) for a in (batch.t, batch.omega_rad_s, batch.bias_rad_s, batch.speed_m_s)
-        )
+        if len(batch.t) == 0:
+            return []
+        key = f"wheels/{name}/speed"
         out: list[Output] = []
-        for i in range(t.size):
+        # .tolist(): plain Python floats for JSON in one pass (NaN becomes None in _f)
+        for t, omega, bias, speed in zip(
+            *(
+                np.asarray(a, dtype=np.float64).tolist()
+                for a in (batch.t, batch.omega_rad_s, batch.bias_rad_s, batch.speed_m_s)
+            ),
+            strict=True,
+        ):
             lost, w.lost_unreported = w.lost_unreported, 0
             out.append(
                 self._out(
-                    f"wheels/{name}/speed",
+                    key,
                     {
-                        "t": _f(t[i]),
+                        "t": _f(t),
                         "t_host": t_host,
                         "wheel": name,
-                        "omega_rad_s": _f(omega[i]),
-                        "bias_rad_s": _f(bias[i]),
-                        "speed_m_s": _f(speed[i]),
+                        "omega_rad_s": _f(omega),
+                        "bias_rad_s": _f(bias),
+                        "speed_m_s": _f(speed),
                         "lost_packets": lost,
                     },
                 )
             )
-        if t.size:
-            w.outputs.add(t.size)
-            w.last_bias = _f(bias[-1])
-            w.last_speed = _f(speed[-1])
+        w.outputs.add(len(out))
+        last = out[-1][1]
+        w.last_bias, w.last_speed = last["bias_rad_s"], last["speed_m_s"]
         return out
 
     def _odometry_outputs(self, t_host: float, odom: Any) -> list[Output]:
-        cols = [
-            np.asarray(a, dtype=np.float64)
-            for a in (
-                odom.t,
-                odom.x_m,
-                odom.y_m,
-                odom.yaw_enu,
-                odom.v_m_s,
-                odom.yaw_rate_rad_s,
-                odom.s_left_m,
-                odom.s_right_m,
-            )
-        ]
+        cols = (
+            odom.t,
+            odom.x_m,
+            odom.y_m,
+            odom.yaw_enu,
+            odom.v_m_s,
+            odom.yaw_rate_rad_s,
+            odom.s_left_m,
+            odom.s_right_m,
+        )
         frame = "utm" if self.anchored else "local"
         out: list[Output] = []
-        for i in range(cols[0].size):
-            t, x, y, yaw, v, r, sl, sr = (c[i] for c in cols)
+        for t, x, y, yaw, v, r, sl, sr in zip(*(np.asarray(c, dtype=np.float64).tolist() for c in cols), strict=True):
             out.append(
                 self._out(
                     "odometry",

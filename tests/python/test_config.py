@@ -55,3 +55,28 @@ def test_bad_values_name_file_and_key(tmp_path: Path, text: str, needle: str) ->
 def test_missing_file() -> None:
     with pytest.raises(config.ConfigError, match="file not found"):
         config.load_gateway("/nonexistent/gateway.toml")
+
+
+def test_example_config_lists_every_key() -> None:
+    """config/gateway.example.toml documents every key of the schema (so a new key cannot go undocumented)."""
+    import dataclasses
+    import tomllib
+
+    doc = tomllib.loads((ROOT / "config" / "gateway.example.toml").read_text())
+    sections = {
+        "vehicle": (config.VehicleConfig, doc["vehicle"]),
+        "wheels.left": (config.WheelConfig, doc["wheels"]["left"]),
+        "filter": (config.FilterConfig, doc["filter"]),
+        "serial.wheels": (config.SerialPortConfig, doc["serial"]["wheels"]),
+        "zenoh": (config.ZenohConfig, doc["zenoh"]),
+        "fusion": (config.FusionConfig, doc["fusion"]),
+        "record": (config.RecordConfig, doc["record"]),
+    }
+    text = (ROOT / "config" / "gateway.example.toml").read_text()
+    for name, (cls, table) in sections.items():
+        for f in dataclasses.fields(cls):
+            if dataclasses.is_dataclass(f.default_factory() if callable(f.default_factory) else None):
+                continue
+            if f.name == "name" and name != "vehicle":
+                continue
+            assert f.name in table or f"# {f.name} =" in text, f"[{name}] {f.name} is not in the example config"

@@ -5,8 +5,9 @@ multicast scouting off), the real pipeline and fusion; the recording replayed bi
 One daemon run covers: every key published at its rate and received by a subscriber in another process; the state
 queryable and the liveliness token; garbage, truncated frames, corrupted NMEA, a wheel port that vanishes and comes
 back at the same (symlink) path, and a subscriber that never reads, all while the daemon keeps running, reports
-them in diagnostics and recovers the stream; SIGTERM exits 0 and removes the token. A second run is killed with
-SIGKILL: the token disappears too.
+them in diagnostics and recovers the stream; SIGTERM exits 0 and removes the token. A second set-up runs the
+daemon as a Zenoh client of a router process (multi-machine use) with a real systemd notify socket: READY=1,
+WATCHDOG=1, the token through the router, gone after SIGKILL; SIGINT exits 0 after STOPPING=1.
 """
 
 from __future__ import annotations
@@ -331,25 +332,71 @@ def test_daemon_end_to_end(tmp_path: Path) -> None:
     assert report.compared > 2000 and report.equal == report.compared
 
 
-def test_token_disappears_when_killed_and_sigint_exits_0(tmp_path: Path) -> None:
-    port = free_port()
-    # a port path that does not exist: the reader retries with backoff while the daemon stays up
-    cfg = write_config(tmp_path, port, tmp_path / "absent-tty", None, record=False)
+class NotifySocket:
+    """A real sd_notify datagram socket, as systemd gives a Type=notify service in NOTIFY_SOCKET."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(str(path))
+        self.seen: list[str] = []
+
+    def wait(self, message: str, timeout: float) -> None:
+        t_end = time.monotonic() + timeout
+        while message not in self.seen:
+            left = t_end - time.monotonic()
+            assert left > 0, f"no {message} from the daemon (got {sorted(set(self.seen))})"
+            self.sock.settimeout(left)
+            try:
+                self.seen.extend(self.sock.recv(4096).decode().split("\n"))
+            except TimeoutError:
+                pass
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def test_through_a_router_systemd_notify_and_kill(tmp_path: Path) -> None:
+    """Multi-machine set-up: the daemon as a Zenoh client of a router, a subscriber on the router. systemd
+    notification (READY, WATCHDOG, STOPPING) on a real notify socket. SIGKILL: the token disappears; SIGINT: exit 0."""
+    router_port = free_port()
+    cfg = tmp_path / "gateway.toml"
+    # a wheel port that does not exist: the reader retries with backoff while the daemon stays up
+    cfg.write_text(
+        f"""
+[vehicle]
+name = "e2e"
+[serial.wheels]
+port = "{tmp_path / "absent-tty"}"
+reconnect_max_s = 0.4
+[zenoh]
+mode = "client"
+connect = ["tcp/127.0.0.1:{router_port}"]
+multicast_scouting = false
+diagnostics_period_s = 5.0
+[record]
+enabled = false
+"""
+    )
     out = tmp_path / "sub.jsonl"
+    notify = NotifySocket(tmp_path / "notify.sock")
     env = {**os.environ, "RUST_LOG": "error"}
+    daemon_env = {**env, "NOTIFY_SOCKET": str(notify.path), "WATCHDOG_USEC": "1000000"}
     with procs() as started:
-        daemon = Proc(
-            [sys.executable, "-m", "inertial_gateway.daemon", "--config", str(cfg)], tmp_path / "d.err", env=env
+        router = Proc(
+            [sys.executable, str(FEED), "router", "--listen", f"tcp/127.0.0.1:{router_port}"],
+            tmp_path / "router.err",
+            env=env,
         )
-        started.append(daemon)
-        wait_listening(port, daemon.p)
+        started.append(router)
+        assert router.readline()["ready"]
         sub = Proc(
             [
                 sys.executable,
                 str(FEED),
                 "subscriber",
                 "--connect",
-                f"tcp/127.0.0.1:{port}",
+                f"tcp/127.0.0.1:{router_port}",
                 "--prefix",
                 PREFIX,
                 "--out",
@@ -360,34 +407,41 @@ def test_token_disappears_when_killed_and_sigint_exits_0(tmp_path: Path) -> None
         )
         started.append(sub)
         assert sub.readline()["ready"]
+        daemon = Proc(
+            [sys.executable, "-m", "inertial_gateway.daemon", "--config", str(cfg)], tmp_path / "d.err", env=daemon_env
+        )
+        started.append(daemon)
+        notify.wait("READY=1", 30.0)
         wait_for(
             lambda: any(s["k"] == "@alive" and s["kind"] == "SampleKind.PUT" for s in read_samples(out)),
             10.0,
-            "liveliness token",
+            "liveliness token through the router",
         )
-        wait_for(lambda: "diagnostics" in by_key(read_samples(out)), 5.0, "diagnostics")
+        # the watchdog period (1 s) overrides the 5 s diagnostics period: ticks (and diagnostics) every 0.5 s
+        notify.wait("WATCHDOG=1", 3.0)
+        wait_for(lambda: "diagnostics" in by_key(read_samples(out)), 3.0, "diagnostics through the router")
         d = latest_diag(out)
         assert d["serial"]["wheels"]["connected"] is False and d["serial"]["wheels"]["open_failures"] >= 1
         assert "gps" not in d["serial"]  # an empty port is not used
         daemon.p.kill()
         daemon.p.wait(timeout=5)
-        t_kill = time.time()
         wait_for(
             lambda: any(s["k"] == "@alive" and s["kind"] == "SampleKind.DELETE" for s in read_samples(out)),
             8.0,
             "token removed after SIGKILL",
         )
-        gone = next(s for s in read_samples(out) if s["k"] == "@alive" and s["kind"] == "SampleKind.DELETE")
-        assert gone["tr"] - t_kill < 8.0
 
-        # SIGINT: a clean exit with code 0
+        # SIGINT: flush, close, exit 0, and tell systemd
+        notify.seen.clear()
         daemon2 = Proc(
-            [sys.executable, "-m", "inertial_gateway.daemon", "--config", str(cfg)], tmp_path / "d2.err", env=env
+            [sys.executable, "-m", "inertial_gateway.daemon", "--config", str(cfg)], tmp_path / "d2.err", env=daemon_env
         )
         started.append(daemon2)
-        wait_listening(port, daemon2.p)
+        notify.wait("READY=1", 30.0)
         daemon2.p.send_signal(signal.SIGINT)
         assert daemon2.p.wait(timeout=15) == 0
+        notify.wait("STOPPING=1", 1.0)
+    notify.close()
 
 
 if __name__ == "__main__":

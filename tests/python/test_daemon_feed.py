@@ -11,6 +11,8 @@ the radio running so that packets are lost, then open a new pty pair and re-poin
 ``--log`` it writes one JSON line per wheel frame: the host time before and after its os.write (the bench's
 latency reference).
 
+router: a Zenoh router on ``--listen`` (as zenohd would be), for the multi-machine set-up.
+
 subscriber: a Zenoh client session on ``--connect`` that writes every sample under ``<prefix>/**`` as a JSON line
 (key suffix, receive time, payload) to ``--out``, plus liveliness events of ``<prefix>/alive``; the stdin command
 ``get`` queries ``<prefix>/state``. ``--stall`` declares a subscriber whose channel is never read.
@@ -314,6 +316,25 @@ def subscriber_main(argv: list[str]) -> int:
     return 0
 
 
+def router_main(argv: list[str]) -> int:
+    """A Zenoh router (the zenohd role) in its own process, until stdin closes."""
+    import zenoh
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--listen", required=True)
+    args = ap.parse_args(argv)
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"router"')
+    conf.insert_json5("listen/endpoints", json.dumps([args.listen]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    session = zenoh.open(conf)
+    print(json.dumps({"ready": True, "zid": str(session.zid())}), flush=True)
+    sys.stdin.readline()
+    session.close()
+    os._exit(0)
+
+
 if __name__ == "__main__":
     role, rest = sys.argv[1], sys.argv[2:]
-    sys.exit(writer_main(rest) if role == "writer" else subscriber_main(rest))
+    roles = {"writer": writer_main, "subscriber": subscriber_main, "router": router_main}
+    sys.exit(roles[role](rest))
