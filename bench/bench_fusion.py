@@ -172,7 +172,7 @@ def worker(kind: str, max_fixes: int, batch_max: int) -> None:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--max-fixes", type=int, default=50_000)
-    ap.add_argument("--isam2-max", type=int, default=20_000,
+    ap.add_argument("--isam2-max", type=int, default=10_000,
                     help="plain iSAM2 is run up to this many fixes (it grows: 50,000 take ~12 min here)")
     ap.add_argument("--batch-max", type=int, default=50_000, help="largest graph re-solved in batch")
     ap.add_argument("--worker", choices=("fixed_lag", "isam2", "batch"))
