@@ -40,10 +40,12 @@ develop: venv
 test: deps develop test-rust test-python test-firmware
 
 test-rust:
+	cargo fmt --all -- --check
 	cargo test --workspace --exclude speedcore-py
 	cargo clippy --workspace --all-targets -- -D warnings
 
 test-python: develop
+	$(VENV)/bin/ruff check python tests bench
 	$(PY) -m pytest -q
 
 test-firmware: deps develop

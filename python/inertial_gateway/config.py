@@ -279,7 +279,7 @@ def load_vehicle(path: str | Path) -> VehicleConfig:
     doc = _read(path)
     unknown = set(doc) - {"vehicle", "wheels"}
     if unknown:
-        raise ConfigError(f"{path}: [{sorted(unknown)[0]}]: unknown section in a vehicle file (known: vehicle, wheels)")
+        raise ConfigError(f"{path}: [{min(unknown)}]: unknown section in a vehicle file (known: vehicle, wheels)")
     return _vehicle(doc, str(path))
 
 

@@ -444,7 +444,7 @@ def _gm_factor(cfg: FusionConfig, k0: int, k1: int, dt: float) -> gtsam.CustomFa
     return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(2, sigma), [G(k0), G(k1)], error)
 
 
-def _bias_prior(cfg: FusionConfig, k: int, mean: F64 | None = None, sigma: float | None = None) -> gtsam.Factor:
+def _bias_prior(cfg: FusionConfig, k: int, mean: F64 | None = None, sigma: float | None = None) -> gtsam.NonlinearFactor:
     s = _opt(cfg, "gps_wander_m") if sigma is None else sigma
     m = np.zeros(2) if mean is None else mean
     return gtsam.PriorFactorPoint2(G(k), m, gtsam.noiseModel.Isotropic.Sigma(2, s))

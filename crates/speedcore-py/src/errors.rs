@@ -3,9 +3,24 @@ use pyo3::create_exception;
 use pyo3::exceptions::PyException;
 use pyo3::prelude::*;
 
-create_exception!(speedcore, SpeedcoreError, PyException, "Base of every error raised by speedcore.");
-create_exception!(speedcore, FrameError, SpeedcoreError, "The wire protocol cannot carry what was given.");
-create_exception!(speedcore, ParameterError, SpeedcoreError, "An estimator parameter is invalid.");
+create_exception!(
+    speedcore,
+    SpeedcoreError,
+    PyException,
+    "Base of every error raised by speedcore."
+);
+create_exception!(
+    speedcore,
+    FrameError,
+    SpeedcoreError,
+    "The wire protocol cannot carry what was given."
+);
+create_exception!(
+    speedcore,
+    ParameterError,
+    SpeedcoreError,
+    "An estimator parameter is invalid."
+);
 
 /// Converts a speedcore error into the matching Python exception.
 pub fn to_py(err: speedcore::Error) -> PyErr {
