@@ -67,6 +67,7 @@ bench: develop
 	$(PY) bench/run.py
 
 fuzz:
+	command -v cargo-fuzz >/dev/null || cargo install --locked cargo-fuzz
 	cd crates/speedcore/fuzz && cargo +nightly fuzz run decoder -- -max_total_time=60
 
 clean:
