@@ -1,4 +1,4 @@
-"""Reader and writer of the drive interchange layout (/work/shared/interchange.md, docs: "Drive interchange layout").
+"""Reader and writer of the drive interchange layout (shared/interchange.md beside the repository, docs: "Drive interchange layout").
 
 A drive is a folder of CSV files: ``imu.csv``, ``gps.csv`` (or ``gps.nmea``), optional ``heading.csv``,
 ``vehicle.toml`` and, for simulated drives, ``truth.csv``. Headers are required, column order may vary, extra columns

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 from types import SimpleNamespace
 
 import gtsam
@@ -359,14 +360,14 @@ def test_bounded_window_over_a_long_drive() -> None:
     assert isinstance(f._smoother, gtsam.IncrementalFixedLagSmoother)
 
 
-def test_real_drive_fused_beats_raw_gps() -> None:
+def test_real_drive_fused_beats_raw_gps(real_drive: Path) -> None:
     """The real WID drive (not made by us): compass 43 deg off course, radius 2.7 % off, 55 s parked first."""
     from inertial_gateway.config import FilterConfig
     from inertial_gateway.drive import read_drive
     from inertial_gateway.gnss import UtmProjector
     from inertial_gateway.pipeline import OdometryPipeline
 
-    drv = read_drive("/work/shared/data/wid-trial10")
+    drv = read_drive(real_drive)
     gps, head, truth = drv.gps, drv.heading, drv.truth
     assert head is not None and truth is not None
     east, north = UtmProjector().to_utm(gps.lat_deg, gps.lon_deg)
