@@ -51,6 +51,9 @@ from .config import WHEEL_NAMES, FilterConfig, VehicleConfig, WheelConfig
 
 F64 = npt.NDArray[np.float64]
 
+_interp = np.interp  # public numpy only (a private compiled entry point would save a few us per call)
+_clip = np.clip
+
 GAP_BRIDGE_S = 0.5  # a per-wheel sample gap longer than this is not bridged: distance held, gap reported
 SILENT_WHEEL_S = 1.0  # odometry advances with one wheel silent this long (its distance held)
 STANDSTILL_START_S = 0.1  # at the start of a stream, standstill is judged on the samples so far from this long on
@@ -62,6 +65,7 @@ WINDOW_SPAN_FACTOR = 1.5  # a standstill window spanning more than this times it
 _QUANT_RAD_S = 1e-5  # standstill statistics on integer counts of this size: exact sliding sums, chunk invariant
 _QUANT_MAX = 1 << 24
 _MAX_LISTED = 50  # gaps / bias events listed in diagnostics (all are counted)
+_EDGE_OFFSETS = np.array([[0.5], [-0.5], [0.0]])  # grid offsets of an output interval's edges and centre
 
 
 # ---------------------------------------------------------------------------------------------------- batches
@@ -206,16 +210,70 @@ class _Standstill:
         self._seen = 0
         # ring buffers indexed by stream position mod window_n: prefix sums S[g] = sum of the counts before sample
         # g (S[0] = 0; uint64 for the squares: wrap-around defined, window differences exact) and sample times
-        self._s1 = np.zeros((window_n, 3), dtype=np.int64)
-        self._s2 = np.zeros((window_n, 3), dtype=np.uint64)
+        # Both sit in one int64 ring (columns 0-2 the counts, 3-5 the squares, whose int64 wrap-around has the
+        # same bits as the uint64 one): `_s1` and `_s2` are views of it
+        self._s12 = np.zeros((window_n, 6), dtype=np.int64)
+        self._s1 = self._s12[:, :3]
+        self._s2 = self._s12[:, 3:].view(np.uint64)
         self._t = np.zeros(window_n)
-        self._last1 = np.zeros(3, dtype=np.int64)  # S[seen]
-        self._last2 = np.zeros(3, dtype=np.uint64)
+        self._last12 = np.zeros(6, dtype=np.int64)  # S[seen] (counts, squares)
+        self._last1 = self._last12[:3]
+        self._last2 = self._last12[3:].view(np.uint64)
 
     def quiet(self, t: F64, gyro_rad_s: F64) -> tuple[npt.NDArray[np.bool_], F64]:
         """Per sample: whether the window ending at it is quiet, and the window's mean axle-axis rate (rad/s,
         sensor sign; NaN where there is no window yet). The axle axis is tested first; the two other axes only
         where the axle passed (most samples of a drive fail on the axle)."""
+        w = self.window_n
+        n = t.size
+        g0 = self._seen
+        if 0 < n < w and g0 + 1 >= w:
+            return self._quiet_steady(t, gyro_rad_s)
+        return self._quiet_general(t, gyro_rad_s)
+
+    def _quiet_steady(self, t: F64, gyro_rad_s: F64) -> tuple[npt.NDArray[np.bool_], F64]:
+        """`quiet` in the steady state (every window full, fewer new samples than a window): the same arithmetic
+        as `_quiet_general` with its index bookkeeping collapsed (every window's lower prefix sum and first time
+        come from the ring, at the slots the new samples then overwrite) and the three axes' counts and squares
+        handled as one (n, 6) int64 block. Fewer numpy calls per chunk; the same numbers."""
+        w = self.window_n
+        n = t.size
+        g0 = self._seen
+        lim = _QUANT_MAX * _QUANT_RAD_S
+        a = _clip(gyro_rad_s, -lim, lim)
+        np.multiply(a, 1.0 / _QUANT_RAD_S, out=a)
+        np.rint(a, out=a)
+        qq = np.empty((n, 6), dtype=np.int64)
+        q = qq[:, :3]
+        q[...] = a
+        np.multiply(q, q, out=qq[:, 3:])  # wraps as the uint64 squares do
+        hi = np.cumsum(qq, axis=0)
+        hi += self._last12  # S[g + 1] for the new samples g
+        r0 = (g0 + 1) % w  # ring slot of S[g + 1 - w] = slot of S[g + 1] (overwritten below)
+        ring: slice | npt.NDArray[np.intp] = slice(r0, r0 + n) if r0 + n <= w else (np.arange(r0, r0 + n) % w)
+        s12 = self._s12
+        m = np.subtract(hi, s12[ring])
+        m = np.true_divide(m, float(w))  # window means of the counts (0-2) and squares (3-5): int64 -> float64 / w
+        var = m[:, 3:] - m[:, :3] * m[:, :3]
+        ax = self.axle
+        mean_a = m[:, ax]
+        # axle: variance and deviation from the window mean; the other axes: variance (all are finite)
+        ok = var.max(axis=1) < self.thr_counts * self.thr_counts
+        ok &= np.abs(q[:, ax] - mean_a) < self.thr_counts
+        # the window's time span: its first sample g + 1 - w sits at the same ring slot (n < w)
+        ok &= (t - self._t[ring]) <= self.max_span_s
+        s12[ring] = hi
+        rt = g0 % w
+        if rt + n <= w:
+            self._t[rt : rt + n] = t
+        else:
+            self._t[np.arange(rt, rt + n) % w] = t
+        self._last12[:] = hi[-1]  # in place: `_last1` and `_last2` are views of it
+        self._seen = g0 + n
+        return ok, mean_a * _QUANT_RAD_S
+
+    def _quiet_general(self, t: F64, gyro_rad_s: F64) -> tuple[npt.NDArray[np.bool_], F64]:
+        """`quiet` for any chunk (stream start, windows still growing, chunks longer than a window)."""
         w = self.window_n
         n = t.size
         lim = _QUANT_MAX * _QUANT_RAD_S
@@ -266,8 +324,8 @@ class _Standstill:
         self._s2[(gi[tail] + 1) % w] = hi2[tail]
         self._t[gi[tail] % w] = t[tail]
         if n:
-            self._last1 = hi1[-1].copy()
-            self._last2 = hi2[-1].copy()
+            self._last12[:3] = hi1[-1]  # in place: `_last1` and `_last2` are views of it
+            self._last12[3:] = hi2[-1].view(np.int64)
         self._seen += n
         return quiet, mean_axle
 
@@ -331,9 +389,7 @@ class WheelPipeline:
         self._theta_last = 0.0  # integral of omega (rad)
         self._beta_last = 0.0  # integral of the bias (rad)
         # buffer of recent samples for interpolation at interval edges
-        self._buf_t = _empty()
-        self._buf_theta = _empty()
-        self._buf_beta = _empty()
+        self._buf = np.empty((3, 0))  # rows: sample time, theta, beta
         self._buf_gaps = np.zeros(0, dtype=np.int64)  # cumulative count of long gaps up to each sample
         self._gaps_total = 0
         self._j_next: int | None = None
@@ -389,26 +445,37 @@ class WheelPipeline:
     # -------------------------------------------------------------------------------------------- internals
 
     def _feed(
-        self, t_s: npt.ArrayLike, gyro_rad_s: npt.ArrayLike
+        self, t_s: npt.ArrayLike, gyro_rad_s: npt.ArrayLike, gyro_finite: bool = False
     ) -> tuple[SpeedBatch, F64, F64, npt.NDArray[np.int64]]:
         """As `feed`, also returning the accepted samples' times, cumulative distances (m) and cumulative counts
-        of long gaps (ending at or before each sample)."""
+        of long gaps (ending at or before each sample). ``gyro_finite``: the caller has checked that every gyro
+        value is finite."""
         t = np.ascontiguousarray(t_s, dtype=np.float64).reshape(-1)
         g = np.ascontiguousarray(gyro_rad_s, dtype=np.float64).reshape(-1, 3)
         if g.shape[0] != t.size:
             raise ValueError(f"t_s has {t.size} samples but gyro_rad_s {g.shape[0]}")
-        # drop samples whose time does not increase (or is not finite)
-        if t.size:
+        n = t.size
+        if n == 0:
+            return SpeedBatch.empty(self.name), _empty(), _empty(), np.zeros(0, dtype=np.int64)
+        # drop samples whose time does not increase (or is not finite). Fast check first: strictly increasing
+        # finite times after the last one and finite gyro values (a non-finite sum sends it to the full check)
+        t_last = self._t_last
+        if not (
+            t[0] > t_last
+            and t[-1] < math.inf
+            and (n == 1 or bool((t[1:] > t[:-1]).all()))
+            and (gyro_finite or math.isfinite(float(g.sum())))
+        ):
             valid = np.isfinite(t) & np.isfinite(g).all(axis=1)
             t_eff = np.where(valid, t, -np.inf)
-            prev_max = np.maximum.accumulate(np.concatenate([[self._t_last], t_eff]))[:-1]
+            prev_max = np.maximum.accumulate(np.concatenate([[t_last], t_eff]))[:-1]
             ok = valid & (t > prev_max)
             if not ok.all():
                 self._n_dropped += int(t.size - ok.sum())
                 t, g = t[ok], g[ok]
-        n = t.size
-        if n == 0:
-            return SpeedBatch.empty(self.name), _empty(), _empty(), np.zeros(0, dtype=np.int64)
+            n = t.size
+            if n == 0:
+                return SpeedBatch.empty(self.name), _empty(), _empty(), np.zeros(0, dtype=np.int64)
         if self._t_first is None:
             self._t_first = float(t[0])
         self._n_samples += n
@@ -416,120 +483,156 @@ class WheelPipeline:
 
         # --- standstill detection and bias initialisation (eqs. 1-3)
         quiet, mean_axle = self._still.quiet(t, g)
-        still = np.zeros(n, dtype=bool)
-        still_bias = np.zeros(n)
         reseed_at: list[tuple[int, float]] = []  # (sample index, axle bias) applied before that sample
-        pos = 0
         cand = self._candidates(quiet, mean_axle, self._bias_ref)
-        while pos < n:
-            if self._bias_init is None:
-                nxt = np.flatnonzero(cand[pos:])
-                if nxt.size == 0:
+        still: npt.NDArray[np.bool_] | None = None  # None: no sample of this call is standing
+        still_bias = _empty()
+        if self._bias_init is not None or cand.any():
+            still = np.zeros(n, dtype=bool)
+            still_bias = np.zeros(n)
+            pos = 0
+            while pos < n:
+                if self._bias_init is None:
+                    nxt = np.flatnonzero(cand[pos:])
+                    if nxt.size == 0:
+                        break
+                    pos += int(nxt[0])
+                    init = None if self._bias3 is None else self._bias3
+                    self._bias_init = speedcore.BiasInit(self.noise, self.sample_rate_hz, init)
+                    self._run_n = 0
+                    self._fed_n = 0
+                    self._pending = np.zeros((0, 3))
+                    self._n_runs += 1
+                    self._run_listed = len(self._runs) < _MAX_LISTED
+                    if self._run_listed:
+                        self._runs.append([float(t[pos]), float(t[pos])])
+                stop = np.flatnonzero(~cand[pos:])
+                end = n if stop.size == 0 else pos + int(stop[0])
+                still[pos:end] = True
+                still_bias[pos:end] = self._still_segment(g[pos:end])
+                self._run_n += end - pos
+                if self._run_listed and end > pos:
+                    self._runs[-1][1] = float(t[end - 1])
+                if end == n:
                     break
-                pos += int(nxt[0])
-                init = None if self._bias3 is None else self._bias3
-                self._bias_init = speedcore.BiasInit(self.noise, self.sample_rate_hz, init)
-                self._run_n = 0
-                self._fed_n = 0
-                self._pending = np.zeros((0, 3))
-                self._n_runs += 1
-                self._run_listed = len(self._runs) < _MAX_LISTED
-                if self._run_listed:
-                    self._runs.append([float(t[pos]), float(t[pos])])
-            stop = np.flatnonzero(~cand[pos:])
-            end = n if stop.size == 0 else pos + int(stop[0])
-            still[pos:end] = True
-            still_bias[pos:end] = self._still_segment(g[pos:end])
-            self._run_n += end - pos
-            if self._run_listed and end > pos:
-                self._runs[-1][1] = float(t[end - 1])
-            if end == n:
-                break
-            # the standstill ends before sample `end`. Its duration counts the detection window (still too, but
-            # not fed to BiasInit: its first samples may hold the end of the deceleration)
-            # The last `STILL_END_GUARD_S` of flagged samples were held back and are dropped (motion onset).
-            w = self._still.window_n
-            fed = self._bias_init.count > 0
-            if fed and self._run_n + w - 1 >= self._min_still_n and self._run_n >= w // 2:
-                assert self._bias3 is not None
-                b_axle = float(speedcore.axle_rate(self._bias3.reshape(1, 3), self.wheel.axle_axis)[0])
-                reseed_at.append((end, b_axle))
-                self._bias_ref = b_axle
-                self._n_reseeds += 1
-                if len(self._reseeds) < _MAX_LISTED:
-                    self._reseeds.append((float(t[end]), b_axle))
-                cand = self._candidates(quiet, mean_axle, self._bias_ref)
-            self._bias_init = None
-            pos = end
-        self._n_still += int(still.sum())
+                # the standstill ends before sample `end`. Its duration counts the detection window (still too,
+                # but not fed to BiasInit: its first samples may hold the end of the deceleration)
+                # The last `STILL_END_GUARD_S` of flagged samples were held back and are dropped (motion onset).
+                w = self._still.window_n
+                fed = self._bias_init.count > 0
+                if fed and self._run_n + w - 1 >= self._min_still_n and self._run_n >= w // 2:
+                    assert self._bias3 is not None
+                    b_axle = float(speedcore.axle_rate(self._bias3.reshape(1, 3), self.wheel.axle_axis)[0])
+                    reseed_at.append((end, b_axle))
+                    self._bias_ref = b_axle
+                    self._n_reseeds += 1
+                    if len(self._reseeds) < _MAX_LISTED:
+                        self._reseeds.append((float(t[end]), b_axle))
+                    cand = self._candidates(quiet, mean_axle, self._bias_ref)
+                self._bias_init = None
+                pos = end
+            self._n_still += int(still.sum())
 
         # --- rate filter (eqs. 4-12 or 13-14), re-seeded with the standstill bias
-        omega = np.empty(n)
-        bias = np.empty(n)
-        a = 0
-        for idx, b_axle in [*reseed_at, (n, math.nan)]:
-            if idx > a:
-                om, bi = self._rate_filter.process(np.ascontiguousarray(z[a:idx]))
-                omega[a:idx] = om
-                bias[a:idx] = bi
-            if idx < n:
-                self._rate_filter.set_bias(b_axle)
-            a = idx
-        omega = np.where(still, 0.0, omega)  # zero-velocity output while standing
-        bias = np.where(still, still_bias, bias)
+        if not reseed_at:
+            omega, bias = self._rate_filter.process(z)
+        else:
+            omega = np.empty(n)
+            bias = np.empty(n)
+            a = 0
+            for idx, b_axle in [*reseed_at, (n, math.nan)]:
+                if idx > a:
+                    om, bi = self._rate_filter.process(np.ascontiguousarray(z[a:idx]))
+                    omega[a:idx] = om
+                    bias[a:idx] = bi
+                if idx < n:
+                    self._rate_filter.set_bias(b_axle)
+                a = idx
+        if still is not None:
+            omega = np.where(still, 0.0, omega)  # zero-velocity output while standing
+            bias = np.where(still, still_bias, bias)
 
-        # --- running integrals on the wheel's own timestamps (trapezoids), long gaps not bridged
-        t_prev = np.concatenate([[self._t_last], t[:-1]])
-        dt = t - t_prev
-        om_prev = np.concatenate([[self._omega_last], omega[:-1]])
-        bi_prev = np.concatenate([[self._bias_last], bias[:-1]])
-        first_ever = not math.isfinite(self._t_last)
-        long_gap = dt > GAP_BRIDGE_S
-        if first_ever:
-            long_gap[0] = False
-            dt[0] = 0.0
-        d_theta = np.where(long_gap, 0.0, 0.5 * (om_prev + omega) * dt)
-        d_beta = np.where(long_gap, 0.0, 0.5 * (bi_prev + bias) * dt)
-        theta = _continue_cumsum(self._theta_last, d_theta)
-        beta = _continue_cumsum(self._beta_last, d_beta)
-        self._gap_stats(t_prev, dt, long_gap, first_ever)
-        gaps_cum = self._gaps_total + np.cumsum(long_gap)
+        # --- running integrals on the wheel's own timestamps (trapezoids), long gaps not bridged.
+        # Row 0 of `acc` is theta (omega), row 1 beta (the bias): the carried integral followed by this call's
+        # trapezoids (the first one from the previous call's last sample), summed sequentially in place, as
+        # `_continue_cumsum` does (the same additions in the same order).
+        first_ever = not math.isfinite(t_last)
+        dt = np.empty(n)
+        dt[0] = 0.0 if first_ever else float(t[0]) - t_last
+        np.subtract(t[1:], t[:-1], out=dt[1:])
+        acc = np.empty((2, n + 1))
+        acc[0, 0] = self._theta_last
+        acc[1, 0] = self._beta_last
+        for row, x, x_last in ((acc[0], omega, self._omega_last), (acc[1], bias, self._bias_last)):
+            row[1] = 0.5 * (x_last + float(x[0])) * float(dt[0])
+            trap = x[:-1] + x[1:]
+            np.multiply(0.5, trap, out=trap)
+            np.multiply(trap, dt[1:], out=row[2:])
+        gaps_cum: npt.NDArray[np.int64]
+        dt_max = float(dt.max())
+        if dt_max > min(GAP_BRIDGE_S, GAP_FACTOR * (1.0 / self.sample_rate_hz)):  # as in `_gap_stats`
+            long_gap = dt > GAP_BRIDGE_S
+            self._gap_stats(np.concatenate(([t_last], t[:-1])), dt, long_gap, first_ever)
+            if long_gap.any():
+                acc[:, 1:][:, long_gap] = 0.0
+                gaps_cum = self._gaps_total + np.cumsum(long_gap)
+            else:
+                gaps_cum = np.full(n, self._gaps_total, dtype=np.int64)
+        else:
+            gaps_cum = np.full(n, self._gaps_total, dtype=np.int64)
+        np.add.accumulate(acc, axis=1, out=acc)
+        theta = acc[0, 1:]
         self._gaps_total = int(gaps_cum[-1])
         self._t_last = float(t[-1])
         self._omega_last = float(omega[-1])
         self._bias_last = float(bias[-1])
-        self._theta_last = float(theta[-1])
-        self._beta_last = float(beta[-1])
+        self._theta_last = float(acc[0, -1])
+        self._beta_last = float(acc[1, -1])
 
-        # --- outputs: averages over [t_j - T/2, t_j + T/2]
-        buf_t = np.concatenate([self._buf_t, t])
-        buf_theta = np.concatenate([self._buf_theta, theta])
-        buf_beta = np.concatenate([self._buf_beta, beta])
-        buf_gaps = np.concatenate([self._buf_gaps, gaps_cum])
+        # --- outputs: averages over [t_j - T/2, t_j + T/2]; `buf` rows: t, theta, beta
+        m = self._buf.shape[1]
+        buf = np.empty((3, m + n))
+        buf[:, :m] = self._buf
+        buf[0, m:] = t
+        buf[1:, m:] = acc[:, 1:]
+        buf_t = buf[0]
+        buf_gaps = np.concatenate((self._buf_gaps, gaps_cum))
         rate = self.output_rate_hz
         if self._j_next is None:
             self._j_next = _first_grid_index(float(buf_t[0]), rate, -0.5)
         j1 = _last_grid_index(float(buf_t[-1]), rate, 0.5)
-        batch = SpeedBatch.empty(self.name)
-        if j1 >= self._j_next:
-            lo = _grid(self._j_next, j1, rate, -0.5)
-            hi = _grid(self._j_next, j1, rate, 0.5)
-            i_lo = np.searchsorted(buf_t, lo, side="right") - 1
-            i_hi = np.searchsorted(buf_t, hi, side="left")
-            ok = buf_gaps[i_hi] == buf_gaps[i_lo]  # no long gap between the samples around the interval
-            th = (np.interp(hi, buf_t, buf_theta) - np.interp(lo, buf_t, buf_theta)) * rate
-            be = (np.interp(hi, buf_t, buf_beta) - np.interp(lo, buf_t, buf_beta)) * rate
-            tj = _grid(self._j_next, j1, rate)
-            self._n_out_skipped += int(ok.size - ok.sum())
-            batch = SpeedBatch(self.name, tj[ok], th[ok], be[ok], th[ok] * self.radius_m)
+        if j1 < self._j_next:
+            batch = SpeedBatch.empty(self.name)
+        else:
+            jj = np.arange(self._j_next, j1 + 1, dtype=np.float64)
+            k = jj.size
+            grid = (jj + _EDGE_OFFSETS) / rate  # rows: upper edges, lower edges, centres (as `_grid`)
+            edges = grid[:2].reshape(-1)
+            hi = grid[0]
+            lo = grid[1]
+            ok_out: npt.NDArray[np.bool_] | None = None  # None: every interval free of long gaps
+            if buf_gaps[0] != buf_gaps[-1]:
+                i_lo = buf_t.searchsorted(lo, side="right") - 1
+                i_hi = buf_t.searchsorted(hi, side="left")
+                ok_out = buf_gaps[i_hi] == buf_gaps[i_lo]  # no long gap between the samples around the interval
+                if ok_out.all():
+                    ok_out = None
+            th_e = _interp(edges, buf_t, buf[1])
+            be_e = _interp(edges, buf_t, buf[2])
+            th = (th_e[:k] - th_e[k:]) * rate
+            be = (be_e[:k] - be_e[k:]) * rate
+            tj = grid[2]
+            if ok_out is None:
+                batch = SpeedBatch(self.name, tj, th, be, th * self.radius_m)
+            else:
+                self._n_out_skipped += int(ok_out.size - ok_out.sum())
+                batch = SpeedBatch(self.name, tj[ok_out], th[ok_out], be[ok_out], th[ok_out] * self.radius_m)
             self._n_out += len(batch)
             self._j_next = j1 + 1
         # keep the samples needed for the next interval's lower edge
         lo_next = (self._j_next - 0.5) / rate
-        keep = max(0, int(np.searchsorted(buf_t, lo_next, side="right")) - 1)
-        self._buf_t = buf_t[keep:]
-        self._buf_theta = buf_theta[keep:]
-        self._buf_beta = buf_beta[keep:]
+        keep = max(0, int(buf_t.searchsorted(lo_next, side="right")) - 1)
+        self._buf = buf[:, keep:]
         self._buf_gaps = buf_gaps[keep:]
         return batch, t, theta * self.radius_m, gaps_cum
 
@@ -569,6 +672,8 @@ class WheelPipeline:
         self, quiet: npt.NDArray[np.bool_], mean_axle: F64, bias_ref: float | None
     ) -> npt.NDArray[np.bool_]:
         """Standstill samples: quiet window whose mean axle rate is the known bias (or a plausible one)."""
+        if not quiet.any():
+            return quiet  # nothing quiet (most chunks of a drive): no candidate
         if bias_ref is None:
             near = np.abs(mean_axle) < INITIAL_BIAS_MAX_RAD_S
         else:
@@ -615,8 +720,7 @@ class OdometryPipeline:
         self.output_rate_hz = float(filt.output_rate_hz)
         self._dr = speedcore.DeadReckoning(vehicle.track_width_m)
         self._origin = (0.0, 0.0, 0.0)
-        self._buf_t = {w: _empty() for w in WHEEL_NAMES}
-        self._buf_s = {w: _empty() for w in WHEEL_NAMES}
+        self._buf_ts = {w: np.empty((2, 0)) for w in WHEEL_NAMES}  # rows: sample time, cumulative distance (m)
         self._buf_g = {w: np.zeros(0, dtype=np.int64) for w in WHEEL_NAMES}  # cumulative long gaps per sample
         self._n_frozen = 0
         self._s_grid_last: dict[str, float] = {}
@@ -637,17 +741,23 @@ class OdometryPipeline:
         g = np.ascontiguousarray(gyro_rad_s, dtype=np.float64).reshape(-1, 3)
         if not (t.size == wi.size == g.shape[0]):
             raise ValueError(f"t_s ({t.size}), wheel_index ({wi.size}) and gyro_rad_s ({g.shape[0]}) differ in length")
-        if wi.size and not ((wi == 0) | (wi == 1)).all():
+        sels = (wi == 0, wi == 1)
+        if wi.size and int(np.count_nonzero(sels[0])) + int(np.count_nonzero(sels[1])) != wi.size:
             raise ValueError("wheel_index must be 0 (left) or 1 (right)")
+        finite = math.isfinite(float(g.sum()))  # every gyro value finite (else each wheel checks per sample)
         speeds: dict[str, SpeedBatch] = {}
-        for i, w in enumerate(WHEEL_NAMES):
-            sel = wi == i
-            batch, ts, ss, gs = self.wheels[w]._feed(t[sel], g[sel])
+        for w, sel in zip(WHEEL_NAMES, sels):
+            batch, ts, ss, gs = self.wheels[w]._feed(t[sel], g[sel], finite)
             speeds[w] = batch
             if ts.size:
-                self._buf_t[w] = np.concatenate([self._buf_t[w], ts])
-                self._buf_s[w] = np.concatenate([self._buf_s[w], ss])
-                self._buf_g[w] = np.concatenate([self._buf_g[w], gs])
+                bts = self._buf_ts[w]  # rows: sample time, cumulative distance
+                m = bts.shape[1]
+                new = np.empty((2, m + ts.size))
+                new[:, :m] = bts
+                new[0, m:] = ts
+                new[1, m:] = ss
+                self._buf_ts[w] = new
+                self._buf_g[w] = np.concatenate((self._buf_g[w], gs))
         return OdometryOutput(speeds, self._odometry())
 
     def run(
@@ -684,7 +794,8 @@ class OdometryPipeline:
         }
 
     def _odometry(self) -> OdometryBatch:
-        bt, bs = self._buf_t, self._buf_s
+        bts = self._buf_ts
+        bt = {w: bts[w][0] for w in WHEEL_NAMES}
         if bt["left"].size == 0 or bt["right"].size == 0:
             return OdometryBatch.empty()  # both wheels must have started
         rate = self.output_rate_hz
@@ -698,39 +809,49 @@ class OdometryPipeline:
         j1 = _last_grid_index(t_end, rate, 0.0)
         if j1 < self._j_next:
             return OdometryBatch.empty()
-        tj = _grid(self._j_next, j1, rate)
-        t_prev = _grid(self._j_next - 1, j1 - 1, rate)
+        grid = _grid(self._j_next - 1, j1, rate)  # t_prev = grid[:-1], tj = grid[1:] (as `_grid` on each range)
+        tj = grid[1:]
+        t_prev = grid[:-1]
+        t_last_grid = float(tj[-1])
+        k = tj.size
         s_grid = {}
         ds = {}
-        frozen = np.zeros(tj.size, dtype=bool)
+        frozen: npt.NDArray[np.bool_] | None = None
         for w in WHEEL_NAMES:
-            s = np.interp(tj, bt[w], bs[w])  # beyond the last sample: held (np.interp clamps)
-            self._n_held[w] += int((tj > last[w]).sum())
+            btw = bt[w]
+            s = _interp(tj, btw, bts[w][1])  # beyond the last sample: held (np.interp clamps)
             s_grid[w] = s
-            ds[w] = np.diff(np.concatenate([[self._s_grid_last.get(w, float(s[0]))], s]))
+            ext = np.empty(k + 1)
+            ext[0] = self._s_grid_last.get(w, float(s[0]))
+            ext[1:] = s
+            ds[w] = ext[1:] - ext[:-1]  # as np.diff
             self._s_grid_last[w] = float(s[-1])
-            # steps (t_prev, t_j] overlapping a long gap of this wheel (or beyond its last sample: silent)
-            i0 = np.searchsorted(bt[w], t_prev, side="right") - 1
-            i1 = np.searchsorted(bt[w], tj, side="left")
-            beyond = i1 >= bt[w].size
             gw = self._buf_g[w]
-            frozen |= beyond | (gw[np.minimum(i1, gw.size - 1)] != gw[np.maximum(i0, 0)])
-        if frozen.any():
+            if t_last_grid <= last[w] and gw[0] == gw[-1]:
+                continue  # no step beyond the last sample, no long gap in the buffer: nothing held or frozen
+            self._n_held[w] += int((tj > last[w]).sum())
+            # steps (t_prev, t_j] overlapping a long gap of this wheel (or beyond its last sample: silent)
+            i0 = btw.searchsorted(t_prev, side="right") - 1
+            i1 = btw.searchsorted(tj, side="left")
+            beyond = i1 >= btw.size
+            fw = beyond | (gw[np.minimum(i1, gw.size - 1)] != gw[np.maximum(i0, 0)])
+            frozen = fw if frozen is None else (frozen | fw)
+        if frozen is not None and frozen.any():
             self._n_frozen += int(frozen.sum())
             for w in WHEEL_NAMES:
                 ds[w] = np.where(frozen, 0.0, ds[w])
-        x, y, yaw = self._dr.process(np.ascontiguousarray(ds["left"]), np.ascontiguousarray(ds["right"]))
+        x, y, yaw = self._dr.process(ds["left"], ds["right"])
         v = (ds["left"] + ds["right"]) * (0.5 * rate)
         yaw_rate = (ds["right"] - ds["left"]) * (rate / self.vehicle.track_width_m)
         self._j_next = j1 + 1
-        self._n_out += tj.size
+        self._n_out += k
         # keep from the last sample at or before the last grid point (the next step starts there)
         t_keep = j1 / rate
         for w in WHEEL_NAMES:
-            keep = max(0, int(np.searchsorted(bt[w], t_keep, side="right")) - 1)
-            self._buf_t[w] = bt[w][keep:]
-            self._buf_s[w] = bs[w][keep:]
-            self._buf_g[w] = self._buf_g[w][keep:]
+            keep = max(0, int(bt[w].searchsorted(t_keep, side="right")) - 1)
+            if keep:
+                self._buf_ts[w] = bts[w][:, keep:]
+                self._buf_g[w] = self._buf_g[w][keep:]
         return OdometryBatch(
             tj, np.asarray(x), np.asarray(y), np.asarray(yaw), v, yaw_rate, s_grid["left"], s_grid["right"]
         )
