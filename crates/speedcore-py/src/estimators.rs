@@ -75,6 +75,22 @@ fn maybe_detach<T: Send>(py: Python<'_>, n: usize, f: impl FnOnce() -> T + Send)
     }
 }
 
+/// A rate filter's batch `process` on a numpy column (GIL released for large batches): (omega, bias) columns.
+fn process_rate<'py>(
+    py: Python<'py>,
+    z_rad_s: &Arr1<'py>,
+    run: impl FnOnce(&[f64], &mut [f64], &mut [f64]) -> speedcore::Result<()> + Send,
+) -> PyResult<Cols2<'py>> {
+    let z = slice1(z_rad_s);
+    let z: &[f64] = &z;
+    let (w, b) = maybe_detach(py, z.len(), move || {
+        let (mut w, mut b) = (vec![0.0; z.len()], vec![0.0; z.len()]);
+        run(z, &mut w, &mut b).map(|_| (w, b))
+    })
+    .map_err(to_py)?;
+    Ok((PyArray1::from_vec(py, w), PyArray1::from_vec(py, b)))
+}
+
 // ------------------------------------------------------------------------------------------------ GyroNoise
 
 /// Physical gyro noise model. Presets from datasheets: ``GyroNoise.lsm6ds33()``, ``GyroNoise.l3gd20h()``.
@@ -338,15 +354,8 @@ impl PyKalmanRate {
 
     /// Batch; returns (omega_rad_s, bias_rad_s) after each sample.
     fn process<'py>(&mut self, py: Python<'py>, z_rad_s: Arr1<'py>) -> PyResult<Cols2<'py>> {
-        let z = slice1(&z_rad_s);
-        let z: &[f64] = &z;
         let inner = &mut self.inner;
-        let (w, b) = maybe_detach(py, z.len(), move || {
-            let (mut w, mut b) = (vec![0.0; z.len()], vec![0.0; z.len()]);
-            inner.process(z, &mut w, &mut b).map(|_| (w, b))
-        })
-        .map_err(to_py)?;
-        Ok((PyArray1::from_vec(py, w), PyArray1::from_vec(py, b)))
+        process_rate(py, &z_rad_s, move |z, w, b| inner.process(z, w, b))
     }
 
     /// Sets the bias, keeping omega + b (the rate estimate moves by the opposite amount).
@@ -380,15 +389,8 @@ impl PyRlsRate {
 
     /// Batch; returns (omega_rad_s, bias_rad_s) after each sample.
     fn process<'py>(&mut self, py: Python<'py>, z_rad_s: Arr1<'py>) -> PyResult<Cols2<'py>> {
-        let z = slice1(&z_rad_s);
-        let z: &[f64] = &z;
         let inner = &mut self.inner;
-        let (w, b) = maybe_detach(py, z.len(), move || {
-            let (mut w, mut b) = (vec![0.0; z.len()], vec![0.0; z.len()]);
-            inner.process(z, &mut w, &mut b).map(|_| (w, b))
-        })
-        .map_err(to_py)?;
-        Ok((PyArray1::from_vec(py, w), PyArray1::from_vec(py, b)))
+        process_rate(py, &z_rad_s, move |z, w, b| inner.process(z, w, b))
     }
 
     /// Replaces the static bias used to correct the model-predicted rate.
