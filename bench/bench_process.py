@@ -2,8 +2,10 @@
 
 Measured (wall clock, this machine): parsing imu.csv (`drive.read_imu`), the estimation pipeline
 (`pipeline.OdometryPipeline.run`: axle rate, standstill detection, BiasInit, KalmanRate, 100 Hz output, dead
-reckoning), and writing speeds.csv + odometry.csv. Target: parse + pipeline under 20 s. GTSAM fusion is not part of
-this figure (see bench_fusion.py).
+reckoning; per sample in Rust, speedcore.OdometryPipeline), and writing speeds.csv + odometry.csv. Target: parse +
+pipeline under 20 s. GTSAM fusion is not part of this figure (see bench_fusion.py). Beside it, the daemon's view: the
+cost of one `OdometryPipeline.feed` call on 10 ms chunks of both wheels (~33 samples, as the daemon feeds the pipeline
+at full rate), over the first minute of the drive; target under 15 us per call.
 
 The drive is generated once (synthetic, vectorised: stops every two minutes, cruising up to 8 m/s, gentle curves,
 gyro bias and noise, packets of 4 samples interleaved as a receiver delivers them, 8 columns as the simulator
@@ -19,6 +21,7 @@ from __future__ import annotations
 import argparse
 import csv
 import io
+import itertools
 import json
 import math
 import os
@@ -104,6 +107,30 @@ def generate(folder: Path, minutes: float, seed: int = 1) -> None:
     dv.write_heading(folder / "heading.csv", th, np.full(th.size, math.pi / 2))
 
 
+def feed_cost_us(
+    vehicle: VehicleConfig, filt: FilterConfig, rates: dict[str, float], t: np.ndarray, w: np.ndarray, g: np.ndarray,
+    seconds: float = 60.0,
+) -> dict[str, float]:
+    """Per-call cost of `OdometryPipeline.feed` on consecutive 10 ms chunks of the first ``seconds`` of the drive
+    (each call timed alone; best of 3 passes for the mean)."""
+    n = int(np.searchsorted(t, t[0] + seconds))
+    edges = np.searchsorted(t[:n], np.arange(t[0], t[n - 1], 0.01))
+    chunks = [(t[a:b], w[a:b], np.ascontiguousarray(g[a:b])) for a, b in itertools.pairwise(edges)]
+    best = math.inf
+    per_call = np.empty(len(chunks))
+    for _ in range(3):
+        pipe = OdometryPipeline(vehicle, filt, rates)
+        for i, c in enumerate(chunks):
+            t0 = time.perf_counter()
+            pipe.feed(*c)
+            per_call[i] = time.perf_counter() - t0
+        if per_call.mean() < best:
+            best = float(per_call.mean())
+            p99 = float(np.percentile(per_call, 99))
+    return {"mean_us": round(best * 1e6, 2), "p99_us": round(p99 * 1e6, 2),
+            "samples_per_call": round(float(np.mean(np.diff(edges))), 1)}
+
+
 def _rss_mb() -> float:
     try:
         import psutil
@@ -168,6 +195,7 @@ def main() -> int:
     out = pipe.run(imu.t, imu.wheel, imu.gyro_rad_s)
     pipeline_s = time.perf_counter() - t0
     rss_after_pipeline = _rss_mb()
+    feed_us = feed_cost_us(vehicle, FilterConfig(kind=args.filter), rates, imu.t, imu.wheel, imu.gyro_rad_s)
     outdir = Path(tempfile.mkdtemp())
     t0 = time.perf_counter()
     n_speed = dv.write_speeds(outdir / "speeds.csv", out.speeds)
@@ -186,6 +214,9 @@ def main() -> int:
     print(f"{'parse + pipeline':<34}{parse_s + pipeline_s:>10.2f}   target < 20 s: "
           f"{'met' if parse_s + pipeline_s < 20 else 'NOT met'}")
     print(f"{'write speeds.csv + odometry.csv':<34}{write_s:>10.2f}   ({n_speed} + {n_odom} rows)")
+    print(f"OdometryPipeline.feed on 10 ms chunks: {feed_us['mean_us']:.1f} us per call mean, "
+          f"{feed_us['p99_us']:.1f} us p99 ({feed_us['samples_per_call']:.1f} samples per call; target < 15 us: "
+          f"{'met' if feed_us['mean_us'] < 15 else 'NOT met'})")
     print(f"RSS after parse {rss_after_parse:.0f} MB, after pipeline {rss_after_pipeline:.0f} MB")
     print(f"standstill re-seeds: {diag['wheels']['left']['bias_reseeds']} left, "
           f"{diag['wheels']['right']['bias_reseeds']} right; gaps {diag['wheels']['left']['gaps']}")
@@ -199,6 +230,7 @@ def main() -> int:
     print(json.dumps({
         "bench": "process", "minutes": args.minutes, "rows": rows, "mb": round(size_mb, 1),
         "parse_s": round(parse_s, 3), "pipeline_s": round(pipeline_s, 3), "write_s": round(write_s, 3),
+        "feed_10ms_us": feed_us,
         "baseline_hour_s": {k: round(v * rows, 2) for k, v in base.items()},
     }))
     return 0

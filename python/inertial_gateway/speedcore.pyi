@@ -257,3 +257,74 @@ class DeadReckoning:
     def pose(self) -> tuple[float, float, float]: ...
     @property
     def track_width_m(self) -> float: ...
+
+# ------------------------------------------------------------------------------------------- pipeline
+# The streaming estimation of pipeline.py (crates/speedcore/src/pipeline.rs): per wheel, every sample goes through
+# the axle rate, standstill detection (integer sliding sums), BiasInit (eqs. 1-3) during standstills, KalmanRate
+# (eqs. 4-12) or RlsRate (eqs. 13-14), running integrals and the output grid; both wheels feed dead reckoning
+# (eq. 16). State is carried sample by sample, so any chunking of the input gives bit-identical outputs.
+# pipeline.py wraps these classes with the configuration dataclasses; use those (WheelPipeline, OdometryPipeline).
+
+PIPELINE_CONSTANTS: dict[str, float]
+"""The rules' constants (GAP_BRIDGE_S, SILENT_WHEEL_S, STANDSTILL_START_S, STILL_END_GUARD_S,
+INITIAL_BIAS_MAX_RAD_S, RLS_REFERENCE_RATE_HZ, GAP_FACTOR, WINDOW_SPAN_FACTOR, QUANT_RAD_S, MAX_LISTED)."""
+
+class WheelPipeline:
+    """One wheel's streaming estimation (see pipeline.py steps 1-5).
+
+    ``radius_m`` is the effective rolling radius; ``noise`` any object with the three GyroNoise properties;
+    ``kind`` "kf" (KalmanRate with ``q_omega``, None: the library default) or "rls" (``rls_forgetting`` per sample
+    at 1660 Hz, rescaled to ``sample_rate_hz``). Raises ParameterError for invalid settings.
+    """
+
+    def __init__(
+        self,
+        axle_axis: str,
+        radius_m: float,
+        sample_rate_hz: float,
+        noise: GyroNoise,
+        kind: str = "kf",
+        q_omega: float | None = None,
+        rls_forgetting: float = 0.99,
+        output_rate_hz: float = 100.0,
+        standstill_window_s: float = 1.0,
+        standstill_threshold_rad_s: float = 0.05,
+        bias_init_min_s: float = 2.0,
+    ) -> None: ...
+    def feed(self, t_s: npt.ArrayLike, gyro_rad_s: npt.ArrayLike) -> tuple[F64, F64, F64, F64]:
+        """Samples (t (N,) s, gyro (N, 3) rad/s); samples whose time does not increase or with non-finite values
+        are dropped. Returns the outputs completed: (t, omega_rad_s, bias_rad_s, speed_m_s). ParameterError if the
+        lengths differ."""
+    def diagnostics(self) -> dict[str, Any]:
+        """Counters: samples, dropped, t_first_s, t_last_s, gaps, gap_lost_s, long_gaps, long_gaps_held_s,
+        long_gap_list, standstill_samples, standstill_runs, standstill_run_list, bias_rad_s (None: never re-seeded),
+        bias_reseeds, bias_reseed_list, outputs, outputs_skipped_gap; settings: sample_rate_hz,
+        rls_forgetting_per_sample (None for "kf"), window_n. Lists hold at most MAX_LISTED [a, b] pairs."""
+    @property
+    def rls_forgetting_per_sample(self) -> float | None:
+        """The RLS forgetting factor per sample at this wheel's rate (None for "kf")."""
+
+class OdometryPipeline:
+    """Both wheels (copies of two fresh WheelPipeline objects, same output rate) and dead reckoning (eq. 16) on the
+    common grid t_j = j / output rate."""
+
+    def __init__(self, left: WheelPipeline, right: WheelPipeline, track_width_m: float) -> None: ...
+    def feed(
+        self, t_s: npt.ArrayLike, wheel_index: npt.ArrayLike, gyro_rad_s: npt.ArrayLike
+    ) -> tuple[
+        tuple[F64, F64, F64, F64], tuple[F64, F64, F64, F64], tuple[F64, F64, F64, F64, F64, F64, F64, F64]
+    ]:
+        """Interleaved samples of both wheels (``wheel_index`` uint8: 0 left, 1 right). Returns what they completed:
+        left and right speeds as (t, omega_rad_s, bias_rad_s, speed_m_s) and odometry as (t, x_m, y_m, yaw_enu,
+        v_m_s, yaw_rate_rad_s, s_left_m, s_right_m). ParameterError (nothing processed) if the lengths differ or
+        a wheel index is not 0 or 1. The GIL is released for batches of 4096 samples or more."""
+    def set_origin(self, x_m: float, y_m: float, yaw_enu: float) -> None:
+        """Anchor dead reckoning at this pose (before any output: the start; afterwards: replaces the pose)."""
+    def wheel_diagnostics(self, index: int) -> dict[str, Any]:
+        """One wheel's counters (0 left, 1 right), as WheelPipeline.diagnostics."""
+    def diagnostics(self) -> dict[str, Any]:
+        """Odometry counters: outputs, held_outputs [left, right] (grid points beyond a wheel's last sample),
+        frozen_steps (both increments dropped: long gap or silent wheel), pose [x, y, yaw], origin [x, y, yaw]."""
+    @property
+    def pose(self) -> tuple[float, float, float]:
+        """Current dead-reckoned pose (x_m, y_m, yaw_enu)."""

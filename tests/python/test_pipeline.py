@@ -18,6 +18,7 @@ from inertial_gateway.config import FilterConfig, VehicleConfig, WheelConfig
 from inertial_gateway.drive import read_imu
 from inertial_gateway.pipeline import (
     GAP_BRIDGE_S,
+    SILENT_WHEEL_S,
     OdometryOutput,
     OdometryPipeline,
     SpeedBatch,
@@ -283,20 +284,42 @@ def test_a_silent_wheel_does_not_stall_the_odometry(short_sim: sim.Drive) -> Non
     assert np.ptp(out.odom.x_m[after]) == 0.0  # pose held
 
 
-def test_non_increasing_samples_are_dropped_and_counted() -> None:
+def test_a_gap_longer_than_silent_wheel_s_gives_the_same_outputs_however_chunked(short_sim: sim.Drive) -> None:
+    # the right wheel is silent for 1.6 s (> SILENT_WHEEL_S) and comes back: the odometry grid advances into the
+    # gap while it is silent (pose held); feeding it at once must give the same arrays and counters
+    imu = short_sim.imu
+    t, w, g = _drop(imu, 1, 12.0, 12.0 + SILENT_WHEEL_S + 0.6)
+    one = OdometryPipeline(short_sim.vehicle, FilterConfig(), short_sim.rate_hz)
+    a = one.feed(t, w, g)
+    edges = [*np.searchsorted(t, np.arange(t[0], t[-1], 0.01)), len(t)]
+    many = OdometryPipeline(short_sim.vehicle, FilterConfig(), short_sim.rate_hz)
+    b = _feed_chunks(many, t, w, g, list(np.diff(edges)))
+    _assert_outputs_equal(a, b)
+    d = one.diagnostics()
+    assert d == many.diagnostics()
+    assert d["wheels"]["right"]["long_gaps"] == 1
+    assert d["odometry"]["held_outputs"]["right"] > 0 and d["odometry"]["frozen_steps"] >= 150
+    inside = (a.odom.t > 12.02) & (a.odom.t < 13.58)
+    assert np.ptp(a.odom.x_m[inside]) == 0.0 and np.ptp(a.odom.s_right_m[inside]) == 0.0
+
+
+def test_non_increasing_and_non_finite_samples_are_dropped_and_counted() -> None:
     segs = [(3.0, 0.0, (0.0, 0.0, 0.02)), (3.0, 5.0, (0.0, 0.0, 0.02))]
     t, g, _ = _synthetic_wheel(400.0, segs)
     t_bad = t.copy()
+    g_bad = g.copy()
     t_bad[500] = t_bad[499]  # duplicate
     t_bad[900] = t_bad[850]  # backwards
+    t_bad[1000] = np.nan
+    g_bad[1100, 1] = np.inf
     wheel = WheelConfig(radius_m=RADIUS_M, axle_axis="+z")
     a = WheelPipeline("left", wheel, FilterConfig(), 400.0)
-    out_a = a.feed(t_bad, g)
+    out_a = a.feed(t_bad, g_bad)
     keep = np.ones(t.size, bool)
-    keep[[500, 900]] = False
+    keep[[500, 900, 1000, 1100]] = False
     b = WheelPipeline("left", wheel, FilterConfig(), 400.0)
     out_b = b.feed(t[keep], g[keep])
-    assert a.diagnostics()["dropped_non_increasing"] == 2
+    assert a.diagnostics()["dropped_non_increasing"] == 4
     assert np.array_equal(out_a.speed_m_s, out_b.speed_m_s) and np.array_equal(out_a.t, out_b.t)
 
 
@@ -304,8 +327,12 @@ def test_bad_input_is_refused() -> None:
     pipe = OdometryPipeline(VehicleConfig(), FilterConfig(), 1660.0)
     with pytest.raises(ValueError, match="wheel_index"):
         pipe.feed(np.array([1.0]), np.array([2]), np.zeros((1, 3)))
+    with pytest.raises(ValueError, match="wheel_index"):
+        pipe.feed(np.array([1.0]), np.array([256]), np.zeros((1, 3)))  # would wrap to 0 as uint8
     with pytest.raises(ValueError, match="length"):
         pipe.feed(np.array([1.0, 2.0]), np.array([0]), np.zeros((1, 3)))
+    with pytest.raises(ValueError, match="shape"):
+        pipe.feed(np.array([1.0]), np.array([0]), np.zeros((1, 2)))
     with pytest.raises(ValueError, match="sample_rate_hz"):
         WheelPipeline("left", WheelConfig(), FilterConfig(), 0.0)
     assert len(SpeedBatch.empty("left")) == 0

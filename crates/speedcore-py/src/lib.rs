@@ -3,6 +3,7 @@ use pyo3::prelude::*;
 
 mod errors;
 mod estimators;
+mod pipeline;
 mod wire;
 
 #[pymodule]
@@ -11,5 +12,6 @@ fn speedcore(m: &Bound<'_, PyModule>) -> PyResult<()> {
     errors::register(m)?;
     wire::register(m)?;
     estimators::register(m)?;
+    pipeline::register(m)?;
     Ok(())
 }

@@ -1,0 +1,323 @@
+//! Python binding of speedcore::pipeline (the streaming per-wheel estimation and dead reckoning): type and error
+//! conversion only. Contract: python/inertial_gateway/speedcore.pyi; the Python API with dataclasses is
+//! python/inertial_gateway/pipeline.py. Inputs are array-likes (float64 / uint8 arrays without a copy), long
+//! batches run with the GIL released, outputs are new numpy arrays.
+use std::borrow::Cow;
+
+use numpy::{
+    AllowTypeChange, Element, PyArray1, PyArrayLike1, PyArrayLike2, PyUntypedArrayMethods,
+};
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+
+use speedcore::noise::GyroNoise;
+use speedcore::odometry::AxleAxis;
+use speedcore::pipeline::{
+    self, OdometryPipeline, PipelineOutputs, RateFilterKind, SpeedOutputs, WheelDiagnostics,
+    WheelPipeline, WheelSettings,
+};
+
+use crate::errors::{to_py, ParameterError};
+
+/// Batches at least this long run with the GIL released (as in estimators.rs).
+const DETACH_MIN_SAMPLES: usize = 4096;
+
+type Col<'py> = Bound<'py, PyArray1<f64>>;
+type Speeds<'py> = (Col<'py>, Col<'py>, Col<'py>, Col<'py>);
+type Odom<'py> = (
+    Col<'py>,
+    Col<'py>,
+    Col<'py>,
+    Col<'py>,
+    Col<'py>,
+    Col<'py>,
+    Col<'py>,
+    Col<'py>,
+);
+
+/// The array's data as a slice: borrowed when contiguous, else copied.
+fn slice1<'a, T: Element + Copy>(a: &'a PyArrayLike1<'_, T, AllowTypeChange>) -> Cow<'a, [T]> {
+    match a.as_slice() {
+        Ok(s) => Cow::Borrowed(s),
+        Err(_) => Cow::Owned(a.as_array().to_vec()),
+    }
+}
+
+/// An (N, 3) array as a row-major slice of 3N values: borrowed when C-contiguous, else copied.
+fn rows3<'a>(a: &'a PyArrayLike2<'_, f64, AllowTypeChange>) -> PyResult<Cow<'a, [f64]>> {
+    if a.shape()[1] != 3 {
+        return Err(ParameterError::new_err(format!(
+            "gyro_rad_s: must have shape (N, 3), got {:?}",
+            a.shape()
+        )));
+    }
+    Ok(match a.as_slice() {
+        Ok(s) if a.is_c_contiguous() => Cow::Borrowed(s),
+        _ => Cow::Owned(a.as_array().iter().copied().collect()),
+    })
+}
+
+/// Runs `f` with the GIL released if `n` is large.
+fn maybe_detach<T: Send>(py: Python<'_>, n: usize, f: impl FnOnce() -> T + Send) -> T {
+    if n >= DETACH_MIN_SAMPLES {
+        py.detach(f)
+    } else {
+        f()
+    }
+}
+
+fn col<'py>(py: Python<'py>, v: &[f64]) -> Col<'py> {
+    PyArray1::from_slice(py, v)
+}
+
+/// The speed columns (t, omega_rad_s, bias_rad_s, speed_m_s) as new arrays; the buffers are cleared.
+fn speed_cols<'py>(py: Python<'py>, s: &mut SpeedOutputs) -> Speeds<'py> {
+    let cols = (
+        col(py, &s.t_s),
+        col(py, &s.omega_rad_s),
+        col(py, &s.bias_rad_s),
+        col(py, &s.speed_m_s),
+    );
+    s.clear();
+    cols
+}
+
+fn wheel_dict<'py>(
+    py: Python<'py>,
+    p: &WheelPipeline,
+    d: &WheelDiagnostics,
+) -> PyResult<Bound<'py, PyDict>> {
+    let out = PyDict::new(py);
+    out.set_item("samples", d.samples)?;
+    out.set_item("dropped", d.dropped)?;
+    out.set_item("t_first_s", d.t_first_s)?;
+    out.set_item("t_last_s", d.t_last_s)?;
+    out.set_item("gaps", d.gaps)?;
+    out.set_item("gap_lost_s", d.gap_lost_s)?;
+    out.set_item("long_gaps", d.long_gaps)?;
+    out.set_item("long_gaps_held_s", d.long_gaps_held_s)?;
+    out.set_item("long_gap_list", d.long_gap_list.clone())?;
+    out.set_item("standstill_samples", d.standstill_samples)?;
+    out.set_item("standstill_runs", d.standstill_runs)?;
+    out.set_item("standstill_run_list", d.standstill_run_list.clone())?;
+    out.set_item("bias_rad_s", d.bias_rad_s)?;
+    out.set_item("bias_reseeds", d.bias_reseeds)?;
+    out.set_item("bias_reseed_list", d.bias_reseed_list.clone())?;
+    out.set_item("outputs", d.outputs)?;
+    out.set_item("outputs_skipped_gap", d.outputs_skipped_gap)?;
+    out.set_item("sample_rate_hz", p.settings().sample_rate_hz)?;
+    out.set_item("rls_forgetting_per_sample", p.rls_forgetting_per_sample())?;
+    out.set_item("window_n", p.window_n())?;
+    Ok(out)
+}
+
+// ------------------------------------------------------------------------------------------ WheelPipeline
+
+/// One wheel's streaming estimation: axle rate, standstill detection, BiasInit (eqs. 1-3), KalmanRate
+/// (eqs. 4-12) or RlsRate (eqs. 13-14), averages on the output grid.
+#[pyclass(name = "WheelPipeline", module = "inertial_gateway.speedcore")]
+pub struct PyWheelPipeline {
+    inner: WheelPipeline,
+    out: SpeedOutputs,
+}
+
+#[pymethods]
+impl PyWheelPipeline {
+    #[new]
+    #[pyo3(signature = (
+        axle_axis, radius_m, sample_rate_hz, noise, kind = "kf", q_omega = None, rls_forgetting = 0.99,
+        output_rate_hz = 100.0, standstill_window_s = 1.0, standstill_threshold_rad_s = 0.05,
+        bias_init_min_s = 2.0
+    ))]
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        axle_axis: &str,
+        radius_m: f64,
+        sample_rate_hz: f64,
+        noise: &Bound<'_, PyAny>,
+        kind: &str,
+        q_omega: Option<f64>,
+        rls_forgetting: f64,
+        output_rate_hz: f64,
+        standstill_window_s: f64,
+        standstill_threshold_rad_s: f64,
+        bias_init_min_s: f64,
+    ) -> PyResult<Self> {
+        let axle_axis: AxleAxis = axle_axis.parse().map_err(to_py)?;
+        let noise = GyroNoise::new(
+            noise.getattr("noise_density_dps_rthz")?.extract()?,
+            noise.getattr("bias_instability_dps")?.extract()?,
+            noise
+                .getattr("rate_random_walk_dps_per_s_rthz")?
+                .extract()?,
+        )
+        .map_err(to_py)?;
+        let filter = match kind {
+            "kf" => RateFilterKind::Kalman { q_omega },
+            "rls" => RateFilterKind::Rls {
+                forgetting_at_reference: rls_forgetting,
+            },
+            _ => {
+                return Err(ParameterError::new_err(format!(
+                    "kind: must be 'kf' or 'rls', got {kind:?}"
+                )))
+            }
+        };
+        let inner = WheelPipeline::new(WheelSettings {
+            axle_axis,
+            radius_m,
+            sample_rate_hz,
+            output_rate_hz,
+            noise,
+            filter,
+            standstill_window_s,
+            standstill_threshold_rad_s,
+            bias_init_min_s,
+        })
+        .map_err(to_py)?;
+        Ok(Self {
+            inner,
+            out: SpeedOutputs::default(),
+        })
+    }
+
+    /// Samples (t (N,) s, gyro (N, 3) rad/s); returns the completed outputs (t, omega_rad_s, bias_rad_s,
+    /// speed_m_s).
+    fn feed<'py>(
+        &mut self,
+        py: Python<'py>,
+        t_s: PyArrayLike1<'py, f64, AllowTypeChange>,
+        gyro_rad_s: PyArrayLike2<'py, f64, AllowTypeChange>,
+    ) -> PyResult<Speeds<'py>> {
+        let t = slice1(&t_s);
+        let g = rows3(&gyro_rad_s)?;
+        let (t, g): (&[f64], &[f64]) = (&t, &g);
+        let (inner, out) = (&mut self.inner, &mut self.out);
+        maybe_detach(py, t.len(), move || inner.feed(t, g, out)).map_err(to_py)?;
+        Ok(speed_cols(py, &mut self.out))
+    }
+
+    /// Counters, lists and settings (pipeline.py builds its diagnostics from these).
+    fn diagnostics<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        wheel_dict(py, &self.inner, self.inner.diagnostics())
+    }
+
+    #[getter]
+    fn rls_forgetting_per_sample(&self) -> Option<f64> {
+        self.inner.rls_forgetting_per_sample()
+    }
+}
+
+// ---------------------------------------------------------------------------------------- OdometryPipeline
+
+/// Both wheels (copies of two fresh WheelPipelines) and dead reckoning (eq. 16) on the common output grid.
+#[pyclass(name = "OdometryPipeline", module = "inertial_gateway.speedcore")]
+pub struct PyOdometryPipeline {
+    inner: OdometryPipeline,
+    out: PipelineOutputs,
+}
+
+#[pymethods]
+impl PyOdometryPipeline {
+    #[new]
+    fn new(
+        left: PyRef<'_, PyWheelPipeline>,
+        right: PyRef<'_, PyWheelPipeline>,
+        track_width_m: f64,
+    ) -> PyResult<Self> {
+        let inner = OdometryPipeline::new(left.inner.clone(), right.inner.clone(), track_width_m)
+            .map_err(to_py)?;
+        Ok(Self {
+            inner,
+            out: PipelineOutputs::default(),
+        })
+    }
+
+    /// Interleaved samples of both wheels (t (N,) s, wheel_index (N,) 0 left / 1 right, gyro (N, 3) rad/s);
+    /// returns (left speeds, right speeds, odometry) completed: speeds as (t, omega_rad_s, bias_rad_s,
+    /// speed_m_s), odometry as (t, x_m, y_m, yaw_enu, v_m_s, yaw_rate_rad_s, s_left_m, s_right_m).
+    fn feed<'py>(
+        &mut self,
+        py: Python<'py>,
+        t_s: PyArrayLike1<'py, f64, AllowTypeChange>,
+        wheel_index: PyArrayLike1<'py, u8, AllowTypeChange>,
+        gyro_rad_s: PyArrayLike2<'py, f64, AllowTypeChange>,
+    ) -> PyResult<(Speeds<'py>, Speeds<'py>, Odom<'py>)> {
+        let t = slice1(&t_s);
+        let w = slice1(&wheel_index);
+        let g = rows3(&gyro_rad_s)?;
+        let (t, w, g): (&[f64], &[u8], &[f64]) = (&t, &w, &g);
+        let (inner, out) = (&mut self.inner, &mut self.out);
+        maybe_detach(py, t.len(), move || inner.feed(t, w, g, out)).map_err(to_py)?;
+        let [left, right] = &mut self.out.speeds;
+        let speeds = (speed_cols(py, left), speed_cols(py, right));
+        let o = &mut self.out.odom;
+        let odom = (
+            col(py, &o.t_s),
+            col(py, &o.x_m),
+            col(py, &o.y_m),
+            col(py, &o.yaw_enu_rad),
+            col(py, &o.v_m_s),
+            col(py, &o.yaw_rate_rad_s),
+            col(py, &o.s_left_m),
+            col(py, &o.s_right_m),
+        );
+        o.clear();
+        Ok((speeds.0, speeds.1, odom))
+    }
+
+    /// Anchors dead reckoning at (x_m, y_m, yaw_enu).
+    fn set_origin(&mut self, x_m: f64, y_m: f64, yaw_enu: f64) -> PyResult<()> {
+        self.inner.set_origin(x_m, y_m, yaw_enu).map_err(to_py)
+    }
+
+    /// One wheel's counters (0 left, 1 right), as WheelPipeline.diagnostics.
+    fn wheel_diagnostics<'py>(
+        &self,
+        py: Python<'py>,
+        index: usize,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let p = self.inner.wheels().get(index).ok_or_else(|| {
+            ParameterError::new_err(format!("index: must be 0 or 1, got {index}"))
+        })?;
+        wheel_dict(py, p, p.diagnostics())
+    }
+
+    /// Odometry counters: outputs, held_outputs (left, right), frozen_steps, pose, origin.
+    fn diagnostics<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let d = self.inner.diagnostics();
+        let out = PyDict::new(py);
+        out.set_item("outputs", d.outputs)?;
+        out.set_item("held_outputs", d.held_outputs)?;
+        out.set_item("frozen_steps", d.frozen_steps)?;
+        let (x, y, yaw) = self.inner.pose();
+        out.set_item("pose", [x, y, yaw])?;
+        let (x, y, yaw) = self.inner.origin();
+        out.set_item("origin", [x, y, yaw])?;
+        Ok(out)
+    }
+
+    /// Current dead-reckoned pose (x_m, y_m, yaw_enu).
+    #[getter]
+    fn pose(&self) -> (f64, f64, f64) {
+        self.inner.pose()
+    }
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<PyWheelPipeline>()?;
+    m.add_class::<PyOdometryPipeline>()?;
+    let c = PyDict::new(m.py());
+    c.set_item("GAP_BRIDGE_S", pipeline::GAP_BRIDGE_S)?;
+    c.set_item("SILENT_WHEEL_S", pipeline::SILENT_WHEEL_S)?;
+    c.set_item("STANDSTILL_START_S", pipeline::STANDSTILL_START_S)?;
+    c.set_item("STILL_END_GUARD_S", pipeline::STILL_END_GUARD_S)?;
+    c.set_item("INITIAL_BIAS_MAX_RAD_S", pipeline::INITIAL_BIAS_MAX_RAD_S)?;
+    c.set_item("RLS_REFERENCE_RATE_HZ", pipeline::RLS_REFERENCE_RATE_HZ)?;
+    c.set_item("GAP_FACTOR", pipeline::GAP_FACTOR)?;
+    c.set_item("WINDOW_SPAN_FACTOR", pipeline::WINDOW_SPAN_FACTOR)?;
+    c.set_item("QUANT_RAD_S", pipeline::QUANT_RAD_S)?;
+    c.set_item("MAX_LISTED", pipeline::MAX_LISTED)?;
+    m.add("PIPELINE_CONSTANTS", c)?;
+    Ok(())
+}
