@@ -49,6 +49,9 @@ STALE_AFTER_S = 0.25  # a wheel without samples for this long is reported stale 
 ANCHOR_HEADING_WAIT_S = 2.0  # after the first fix, wait this long for a heading before anchoring with yaw 0
 MAX_GAPS_REPORTED = 10
 MAX_PENDING_SAMPLES = 4096  # samples held for the pipeline at most (see on_wheel_bytes)
+WAKE_MARGIN_S = 0.0005  # the wheel reader wakes this long before the next output can be due (`hold_until`)
+HOLD_LAG_S = 0.05  # a wheel this far behind the other does not set the reader's wake-up time
+MAX_HOLD_S = 0.01  # the wheel reader never sleeps longer than this between reads
 FUSION_TIMING_KEYS = ("update_ms", "init_update_ms")  # wall-clock parts of fusion.diagnostics()
 
 
@@ -143,11 +146,14 @@ class GatewayCore:
         self._defer = defer_pipeline
         self._output_rate_hz = float(cfg.filter.output_rate_hz)
         self._newest: list[float | None] = [None, None]  # newest mapped sample time per wheel
+        self._packet_s: list[float | None] = [None, None]  # a wheel node's packet period (last packet), s
         self._edge_k: list[int | None] = [None, None]  # speed interval (ending at (k + 1/2) / rate) per wheel
         self._grid_k: int | None = None  # odometry grid point of the lagging wheel
         self._batch_s = float(cfg.zenoh.publish_batch_s)
         self._t_fed: float | None = None
         self._odom_for_fusion: Any = None  # odometry of stage 1 waiting for stage 2
+        self._odom_pending: list[Any] = []  # odometry batches not yet handed to the fusion (`_flush_odometry`)
+        self._pipeline = pipeline
         self.pipeline_feeds = 0
 
     # ------------------------------------------------------------------------------------------------ helpers
@@ -239,6 +245,15 @@ class GatewayCore:
             w.samples.add(len(tn))
             w.last_arrival = t_host
             w.last_sample_t = newest[hit[1]] = float(mapped[-1])  # mapped times increase per node
+            if len(tn) > 1:
+                # the node's packet period (samples in its last packet x sample interval), for `hold_until`
+                sq = cols["seq"] if idx is None else cols["seq"][idx]
+                k = 1
+                while k < len(sq) and sq[-1 - k] == sq[-1]:
+                    k += 1
+                dt = float(mapped[-1] - mapped[-2])
+                if k < len(sq) or dt > 0.0:
+                    self._packet_s[hit[1]] = k * dt if 0.0 < dt < 0.01 else None
             if w.stale:
                 w.stale = False
                 log.info("wheel samples again", extra={"wheel": w.name})
@@ -303,18 +318,61 @@ class GatewayCore:
         return outputs
 
     def _fuse_odometry(self, t_host: float, _data: bytes = b"") -> list[Output]:
-        """Stage 2 of a wheel chunk: the new dead reckoning into the fusion, and the propagated pose."""
+        """Stage 2 of a wheel chunk: the propagated pose when one is due ([zenoh] pose_rate_hz).
+
+        The fusion needs the dead reckoning only for that pose and at GPS fixes, so the batches wait in
+        ``_odom_pending`` until one of them (`_flush_odometry`): one fusion call per pose instead of one per
+        10 ms. The fusion's result does not depend on how its odometry is chunked."""
         odom, self._odom_for_fusion = self._odom_for_fusion, None
         if odom is None:
             return []
-        self.fusion.add_odometry(odom)
+        self._odom_pending.append(odom)
         t_last = float(odom.t[-1])
         if self._last_pose_t is None or t_last - self._last_pose_t >= self._pose_period_s:
+            self._flush_odometry()
             pose = self.fusion.pose_at(t_last)
             if pose is not None:
                 self._last_pose_t = t_last
                 return [self._pose_output(t_host, pose, "odometry")]
         return []
+
+    def hold_until(self) -> float | None:
+        """Host time before which no wheel bytes can complete an output, less `WAKE_MARGIN_S`; None: unknown.
+
+        Mapped sample times are a lower envelope of arrival times (`timesync`), so the packet that carries the
+        first sample past the next speed-interval edge (t_j + T/2) of a wheel, or past the next odometry grid
+        point t_j of the lagging wheel, cannot arrive before that edge. The serial reader may sleep until then
+        and take the frames that came meanwhile in one read: the output is as early as before, for fewer reads
+        (each read of a pty or USB port costs a wake-up). A wheel more than `HOLD_LAG_S` behind the other
+        (silent, or resynchronising) does not count; no wheel known: None (read at once)."""
+        rate = self._output_rate_hz
+        n0, n1 = self._newest
+        if n0 is None and n1 is None:
+            return None
+        lead = max(t for t in (n0, n1) if t is not None)
+        due = math.inf
+        edges = [None if k is None else (k + 0.5) / rate for k in self._edge_k]
+        if n0 is not None and n1 is not None and self._grid_k is not None and abs(n0 - n1) <= HOLD_LAG_S:
+            i_lag = 0 if n0 <= n1 else 1
+            t_grid = (self._grid_k + 1) / rate
+            e = edges[i_lag]
+            edges[i_lag] = t_grid if e is None else min(e, t_grid)
+        for t_new, edge, packet_s in zip((n0, n1), edges, self._packet_s, strict=True):
+            if t_new is None or edge is None or lead - t_new > HOLD_LAG_S:
+                continue
+            if packet_s is not None and edge > t_new:
+                # the first sample past the edge comes in the first packet whose last sample is past it
+                edge = t_new + math.ceil((edge - t_new) / packet_s - 1e-6) * packet_s
+            due = min(due, edge)
+        return due - WAKE_MARGIN_S if math.isfinite(due) else None
+
+    def _flush_odometry(self) -> None:
+        """Hand the dead reckoning held for the fusion over to it (before a pose, a fix or diagnostics)."""
+        pend = self._odom_pending
+        if pend:
+            batch = pend[0] if len(pend) == 1 else self._pipeline.OdometryBatch.concat(pend)
+            pend.clear()
+            self.fusion.add_odometry(batch)
 
     def _events(
         self,
@@ -517,6 +575,7 @@ class GatewayCore:
             self.first_fix_t = t_host
         if fix.hdop is not None and fix.hdop > self.cfg.fusion.max_hdop:
             return outputs  # published, but not fused (fusion would reject it too; saves the update)
+        self._flush_odometry()
         fused = self.fusion.add_gps(t, east, north, fix.hdop, int(fix.fix_quality))
         if fused is not None:
             self.fixes_fused += 1
@@ -559,6 +618,7 @@ class GatewayCore:
     def _fusion_diagnostics(self) -> dict[str, Any]:
         """Fusion counters without its wall-clock update timings (not a function of the inputs: the daemon
         publishes them in the non-recorded part of diagnostics, see `timing_diagnostics`)."""
+        self._flush_odometry()
         d = dict(self.fusion.diagnostics())
         for key in FUSION_TIMING_KEYS:
             d.pop(key, None)
@@ -650,9 +710,13 @@ class SerialReader(threading.Thread):
         on_bytes: Callable[[float, bytes], None],
         stop: threading.Event,
         min_read_interval_s: float = 0.0,
+        hold_until: Callable[[], float | None] | None = None,
     ) -> None:
         super().__init__(name=f"serial-{name}", daemon=True)
         self.min_read_interval_s = min_read_interval_s  # >0: let bytes gather between reads (fewer, larger chunks)
+        self.hold_until = hold_until  # host time before which reading again is of no use (None: read at once)
+        self.holds = 0
+        self.held_s = 0.0
         self.channel = name
         self.port = port
         self.on_bytes = on_bytes
@@ -676,6 +740,8 @@ class SerialReader(threading.Thread):
             "open_failures": self.open_failures,
             "bytes": self.bytes,
             "chunks": self.chunks,
+            "holds": self.holds,
+            "held_s": round(self.held_s, 3),
             "last_error": self.last_error,
             "alive": self.is_alive(),
         }
@@ -747,10 +813,17 @@ class SerialReader(threading.Thread):
             self.bytes += len(data)
             self.chunks += 1
             on_bytes(t_host, data)
-            if self.min_read_interval_s > 0.0:
-                pause = self.min_read_interval_s - (time.time() - t_host)
-                if pause > 0.0:
-                    stop.wait(pause)
+            # let bytes gather in the port's buffer while they cannot complete an output (at most MAX_HOLD_S)
+            now = time.time()
+            pause = self.min_read_interval_s - (now - t_host)
+            if self.hold_until is not None:
+                until = self.hold_until()
+                if until is not None:
+                    pause = max(pause, min(until - now, MAX_HOLD_S))
+            if pause > 0.0:
+                self.holds += 1
+                self.held_s += pause
+                time.sleep(pause)
 
 
 class RecordingWriter(threading.Thread):
@@ -938,7 +1011,16 @@ class Daemon:
 
             # with [zenoh] publish_batch_s, outputs wait anyway: reading at half that period costs nothing more
             pause = 0.5 * self.cfg.zenoh.publish_batch_s if channel == WHEEL_CHANNEL else 0.0
-            self.readers.append(SerialReader(channel, port, on_bytes, self.stop, min_read_interval_s=pause))
+            self.readers.append(
+                SerialReader(
+                    channel,
+                    port,
+                    on_bytes,
+                    self.stop,
+                    min_read_interval_s=pause,
+                    hold_until=core.hold_until if channel == WHEEL_CHANNEL else None,
+                )
+            )
         previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         for r in self.readers:
             r.start()

@@ -223,3 +223,26 @@ def test_deferred_pipeline_feeds_give_the_same_outputs_in_the_same_chunks() -> N
     assert eager == deferred  # every output identical and published on the same chunk
     assert sum(len(c) for c in eager) > 1500
     assert n_deferred < 0.6 * n_eager, (n_deferred, n_eager)
+
+
+def test_hold_until_is_a_lower_bound_of_the_next_output() -> None:
+    """`hold_until` (the wheel reader sleeps until then): no chunk that completes a speed or odometry output
+    arrives before the hold computed after the previous chunk (once the clock envelopes have settled), and most
+    chunks that complete nothing do (so the reader merges them into fewer reads)."""
+    inputs = [i for i in make_inputs(12.0, seed=3, gps=False) if i[0] == "wheels"]
+    core = GatewayCore(_cfg())
+    hold: float | None = None
+    early_with_output: list[float] = []
+    idle = idle_early = 0
+    for _, t, data in inputs:
+        out = core.on_wheel_bytes(t, data)
+        if t - inputs[0][1] > 3.0 and hold is not None:
+            completes = any(k in ("wheels/left/speed", "wheels/right/speed", "odometry") for k, _ in out)
+            if completes and t < hold:
+                early_with_output.append(hold - t)
+            if not completes:
+                idle += 1
+                idle_early += t < hold
+        hold = core.hold_until()
+    assert not early_with_output, (len(early_with_output), max(early_with_output))
+    assert idle > 500 and idle_early > 0.5 * idle, (idle, idle_early)
