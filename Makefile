@@ -63,7 +63,10 @@ lint: develop
 demo: deps develop
 	$(PY) -m inertial_gateway.demo --duration $(DURATION)
 
+# the decoder's damage statistics (1M damaged frames: how often damage passes COBS + CRC-16) are a measurement,
+# kept beside its property tests as an ignored test and run here
 bench: develop
+	cargo test --release -q -p speedcore --test decoder_props -- --ignored damage_statistics --nocapture
 	$(PY) bench/run.py
 
 fuzz:

@@ -298,6 +298,18 @@ def test_malformed_gps_and_missing_files_are_named(real_drive: Path, tmp_path: P
         read_drive(folder)
 
 
+def test_no_fix_rows_may_have_empty_positions(tmp_path: Path) -> None:
+    """interchange.md: a `fix` 0 row must be ignored, whatever its lat/lon hold (loggers write them empty);
+    an empty position on a row with a fix is an error that names the line and the column."""
+    gps = tmp_path / "gps.csv"
+    gps.write_text("t,lat,lon,alt,fix,hdop\n0.0,22.3,87.3,30,1,1.0\n0.2,,,,0,\n0.4,22.3000001,87.3,30,1,1.0\n")
+    g = drive.read_gps_csv(gps)
+    assert len(g.t) == 2 and g.rows_no_fix == 1 and np.array_equal(g.t, [0.0, 0.4])
+    gps.write_text("t,lat,lon,fix\n0.0,22.3,87.3,1\n0.2,,87.3,1\n")
+    with pytest.raises(DriveError, match=r"gps\.csv: line 3: column 'lat': empty value"):
+        drive.read_gps_csv(gps)
+
+
 # ---------------------------------------------------------------------------------------------- reader
 
 

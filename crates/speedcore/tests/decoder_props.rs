@@ -9,7 +9,7 @@
 //! number of bit errors in these short frames, but other damage (a broken COBS code byte, dropped or inserted
 //! bytes) escapes it with probability about 2^-16, so a random seed could in rare runs find a collision
 //! that is a property of CRC-16, not a decoder bug. `damage_statistics` (ignored; run with --ignored) measures
-//! that rate over a million damaged frames.
+//! that rate over a million damaged frames; `make bench` runs it.
 
 use proptest::prelude::*;
 use proptest::test_runner::{Config, RngSeed};
@@ -438,7 +438,8 @@ proptest! {
     }
 }
 
-/// How often does damage get past COBS + CRC-16 + packet checks? Prints the rate; run with `--ignored`.
+/// How often does damage get past COBS + CRC-16 + packet checks? Prints the rate; a measurement, run by
+/// `make bench` (`--ignored`).
 #[test]
 #[ignore]
 fn damage_statistics() {
