@@ -36,7 +36,7 @@ import numpy as np
 
 from .config import ConfigError, GatewayConfig, SerialPortConfig, load_gateway
 from .diagnostics import ProcessMetrics, RateMeter, json_safe, setup_logging
-from .timesync import ClockSync, MonotonicMapper
+from .timesync import ClockSync
 
 log = logging.getLogger("inertial_gateway.daemon")
 
@@ -47,10 +47,7 @@ GPS_CHANNEL = "gps"
 TICK_CHANNEL = "tick"  # recorded as raw/tick (empty) at every tick(), so that replay reproduces diagnostics too
 STALE_AFTER_S = 0.25  # a wheel without samples for this long is reported stale (radio silence)
 ANCHOR_HEADING_WAIT_S = 2.0  # after the first fix, wait this long for a heading before anchoring with yaw 0
-MAX_GAPS_REPORTED = 10
-MAX_PENDING_SAMPLES = 4096  # samples held for the pipeline at most (see on_wheel_bytes)
-WAKE_MARGIN_S = 0.0005  # the wheel reader wakes this long before the next output can be due (`hold_until`)
-HOLD_LAG_S = 0.05  # a wheel this far behind the other does not set the reader's wake-up time
+WHEEL_NAMES = ("left", "right")  # wheel index 0, 1 of speedcore.WheelStream
 MAX_HOLD_S = 0.01  # the wheel reader never sleeps longer than this between reads
 FUSION_TIMING_KEYS = ("update_ms", "init_update_ms")  # wall-clock parts of fusion.diagnostics()
 
@@ -73,60 +70,54 @@ def _f(x: Any) -> float | None:
 
 
 class _WheelState:
-    """Per-wheel bookkeeping of the core (counts, last values, gaps); plain data."""
+    """Per-wheel bookkeeping of the core beside `speedcore.WheelStream`'s counters: output rates, last values,
+    staleness; plain data."""
 
-    def __init__(self, name: str, node: int) -> None:
+    def __init__(self, name: str, index: int) -> None:
         self.name = name
-        self.node = node
-        self.samples = RateMeter()
+        self.index = index
+        self.key = f"wheels/{name}/speed"
+        self.samples = RateMeter()  # fed from the stream's sample count at each diagnostics
         self.outputs = RateMeter()
-        self.lost_packets = 0
-        self.lost_unreported = 0  # packets lost since the previous speed message (goes into that message)
-        self.gap_events = 0
-        self.resets = 0
-        self.gaps: deque[dict[str, Any]] = deque(maxlen=MAX_GAPS_REPORTED)
-        self.last_arrival: float | None = None
-        self.last_sample_t: float | None = None
         self.last_bias: float | None = None
         self.last_speed: float | None = None
         self.stale = False
         self.stale_events = 0
-        self.status: dict[str, Any] | None = None
+        self.samples_when_stale = 0
 
 
 class GatewayCore:
     """The daemon's computation as a pure function of (t_host, bytes) inputs (see the module docstring).
 
-    Wheel bytes go through `speedcore.FrameDecoder`; each node's clock is mapped onto host time by a
-    `timesync.ClockSync` fed with (chunk arrival, newest sample) pairs; samples go to
-    `pipeline.OdometryPipeline` (bias initialisation, KF or RLS per wheel, wheel speed, dead reckoning eq. 16)
-    and the dead-reckoning batches to `fusion.OnlineFusion`. GPS bytes go through `gnss.GnssParser`; fixes are
-    projected to UTM (zone chosen at the first fix) and fused. Each method returns the outputs to publish.
-    ``defer_pipeline=False`` feeds the pipeline every chunk (for tests: the outputs must be the same).
+    Wheel bytes go through `speedcore.WheelStream` in one call per chunk: the frame decoder, each wheel node's
+    clock mapped onto host time (lower envelope of (chunk arrival, newest sample) pairs, `timesync`), gap, reset
+    and status bookkeeping, and `pipeline.OdometryPipeline` (bias initialisation, KF or RLS per wheel, wheel
+    speed, dead reckoning eq. 16) fed on every chunk; the dead-reckoning batches go to `fusion.OnlineFusion`.
+    GPS bytes go through `gnss.GnssParser`; fixes are projected to UTM (zone chosen at the first fix) and fused.
+    Each method returns the outputs to publish.
     """
 
-    def __init__(self, cfg: GatewayConfig, defer_pipeline: bool = True) -> None:
+    def __init__(self, cfg: GatewayConfig) -> None:
         # imported here so that `check-config` does not load GTSAM
         from . import fusion, gnss, pipeline, speedcore
 
         self.cfg = cfg
         self._gnss = gnss
-        self.decoder = speedcore.FrameDecoder()
         self.gps_parser = gnss.GnssParser(cfg.gps_serial.format if cfg.gps_serial.format != "frames" else "nmea")
         self.utm = gnss.UtmProjector()
         self.odometry = pipeline.OdometryPipeline(cfg.vehicle, cfg.filter)
+        # the whole wheel path per chunk; it feeds the pipeline's core, which self.odometry keeps anchoring
+        # (set_origin) and reporting (diagnostics)
+        self.stream = speedcore.WheelStream(
+            self.odometry.core, cfg.vehicle.left.node, cfg.vehicle.right.node, cfg.zenoh.publish_batch_s
+        )
         self.fusion = fusion.OnlineFusion(cfg.fusion, cfg.vehicle.track_width_m)
-        self.wheels = {
-            "left": _WheelState("left", cfg.vehicle.left.node),
-            "right": _WheelState("right", cfg.vehicle.right.node),
-        }
-        self._node_wheel = {cfg.vehicle.left.node: ("left", 0), cfg.vehicle.right.node: ("right", 1)}
-        self.clocks: dict[int, MonotonicMapper] = {}
+        self.wheels = {name: _WheelState(name, i) for i, name in enumerate(WHEEL_NAMES)}
+        self._wheel_list = tuple(self.wheels.values())
+        self._stale_wheels = 0
         self.gps_clock = ClockSync(bin_s=2.0, window_s=60.0, reset_threshold_s=1.0)
         self.seq: dict[str, int] = {}
-        self.unknown_node_samples = 0
         self.core_errors = 0
-        self.receiver_status: dict[str, Any] | None = None
         self.odom_rate = RateMeter()
         self.gps_rate = RateMeter()
         self.heading_rate = RateMeter()
@@ -141,20 +132,9 @@ class GatewayCore:
         self._pose_period_s = 1.0 / cfg.zenoh.pose_rate_hz
         self._last_pose_t: float | None = None
         self._t_first: float | None = None
-        self._pend: list[tuple[Any, Any, Any]] = []  # samples held for the pipeline (t_s, wheel_index, gyro)
-        self._pend_n = 0
-        self._defer = defer_pipeline
-        self._output_rate_hz = float(cfg.filter.output_rate_hz)
-        self._newest: list[float | None] = [None, None]  # newest mapped sample time per wheel
-        self._packet_s: list[float | None] = [None, None]  # a wheel node's packet period (last packet), s
-        self._edge_k: list[int | None] = [None, None]  # speed interval (ending at (k + 1/2) / rate) per wheel
-        self._grid_k: int | None = None  # odometry grid point of the lagging wheel
-        self._batch_s = float(cfg.zenoh.publish_batch_s)
-        self._t_fed: float | None = None
-        self._odom_for_fusion: Any = None  # odometry of stage 1 waiting for stage 2
-        self._odom_pending: list[Any] = []  # odometry batches not yet handed to the fusion (`_flush_odometry`)
+        self._odom_for_fusion: list[Any] | None = None  # odometry rows of stage 1 for stage 2
+        self._odom_pending: list[list[Any]] = []  # odometry rows not yet handed to the fusion
         self._pipeline = pipeline
-        self.pipeline_feeds = 0
 
     # ------------------------------------------------------------------------------------------------ helpers
 
@@ -164,16 +144,6 @@ class GatewayCore:
         payload["seq"] = n
         return key, payload
 
-    def _clock(self, node: int) -> MonotonicMapper:
-        c = self.clocks.get(node)
-        if c is None:
-            c = self.clocks[node] = MonotonicMapper(ClockSync())
-        return c
-
-    def _wheel_of_node(self, node: int) -> _WheelState | None:
-        hit = self._node_wheel.get(node)
-        return self.wheels[hit[0]] if hit else None
-
     # ------------------------------------------------------------------------------------------------ wheels
 
     def on_wheel_bytes(self, t_host: float, data: bytes) -> list[Output]:
@@ -182,7 +152,8 @@ class GatewayCore:
 
     def wheel_stage1(self, t_host: float, data: bytes) -> list[Output]:
         """`on_wheel_bytes` in two stages, so that the daemon publishes the speeds and the odometry before the
-        fusion works on them: stage 1 decodes, maps the clocks, runs the pipeline (speed and odometry outputs)."""
+        fusion works on them: stage 1 decodes, maps the clocks, runs the pipeline (speed and odometry outputs),
+        all in one `speedcore.WheelStream.feed` call."""
         return self._guard(self._on_wheel_bytes, t_host, data)
 
     def wheel_stage2(self, t_host: float) -> list[Output]:
@@ -207,115 +178,42 @@ class GatewayCore:
     def _on_wheel_bytes(self, t_host: float, data: bytes) -> list[Output]:
         if self._t_first is None:
             self._t_first = t_host
-        cols = self.decoder.feed(data)
-        events = self.decoder.events()
-        nodes = cols["node"]
-        n = len(nodes)
-        # last sample times before this chunk, for gaps that start before it
-        before = {name: w.last_sample_t for name, w in self.wheels.items()} if events else {}
-        if not n:
-            self._events(t_host, events, nodes, cols["t_node_s"], np.empty(0), before)
+        # decode, map the node clocks, book gaps/resets/status, run the pipeline: one call (speedcore/stream.rs)
+        done = self.stream.feed(t_host, data)
+        if self._stale_wheels:
+            self._clear_stale()
+        if done is None:
             return []
-        t_node = cols["t_node_s"]
-        first = int(nodes[0])
-        # usually one node per chunk: skip the grouping then
-        groups: list[tuple[int, Any]] = (
-            [(first, None)]
-            if n == 1 or bool((nodes == first).all())
-            else [(int(k), nodes == k) for k in np.unique(nodes)]
-        )
-        t_s = np.empty(n, dtype=np.float64)
-        wheel_index = np.empty(n, dtype=np.uint8)
-        newest: list[float | None] = [None, None]
-        for node, idx in groups:
-            tn = t_node if idx is None else t_node[idx]
-            clock = self._clock(node)
-            clock.update(t_host, float(tn[-1]))  # the decoder's node times increase per node
-            mapped = clock.map_array(tn)
-            hit = self._node_wheel.get(node)
-            if idx is None:
-                t_s = mapped
-                wheel_index[:] = 255 if hit is None else hit[1]
-            else:
-                t_s[idx] = mapped
-                wheel_index[idx] = 255 if hit is None else hit[1]
-            if hit is None:
-                continue
-            w = self.wheels[hit[0]]
-            w.samples.add(len(tn))
-            w.last_arrival = t_host
-            w.last_sample_t = newest[hit[1]] = float(mapped[-1])  # mapped times increase per node
-            if len(tn) > 1:
-                # the node's packet period (samples in its last packet x sample interval), for `hold_until`
-                sq = cols["seq"] if idx is None else cols["seq"][idx]
-                k = 1
-                while k < len(sq) and sq[-1 - k] == sq[-1]:
-                    k += 1
-                dt = float(mapped[-1] - mapped[-2])
-                if k < len(sq) or dt > 0.0:
-                    self._packet_s[hit[1]] = k * dt if 0.0 < dt < 0.01 else None
-            if w.stale:
-                w.stale = False
-                log.info("wheel samples again", extra={"wheel": w.name})
-        if events:
-            self._events(t_host, events, nodes, t_node, t_s, before)
-        gyro = cols["gyro_rad_s"]
-        if newest[0] is None and newest[1] is None:
-            self.unknown_node_samples += n
-            return []
-        if len(groups) > 1 or first not in self._node_wheel:
-            known = wheel_index != 255
-            if not known.all():
-                self.unknown_node_samples += int((~known).sum())
-                t_s, wheel_index, gyro = t_s[known], wheel_index[known], gyro[known]
-        # The pipeline's outputs do not depend on how its input is chunked, so samples are held here until one
-        # can complete an output: a wheel's newest sample crosses the end of a speed interval (t_j + T/2), or the
-        # lagging wheel's crosses an odometry grid point t_j (T = 1 / output rate). Same outputs, in the same
-        # chunk, for a fraction of the calls.
-        self._pend.append((t_s, wheel_index, gyro))
-        self._pend_n += len(t_s)
-        crossed = self._pend_n >= MAX_PENDING_SAMPLES or not self._defer
-        rate = self._output_rate_hz
-        for i, t_new in enumerate(newest):
-            if t_new is not None:
-                self._newest[i] = t_new
-                k = math.floor(t_new * rate + 0.5)
-                if k != self._edge_k[i]:
-                    self._edge_k[i] = k
-                    crossed = True
-        lag_0, lag_1 = self._newest
-        if lag_0 is not None and lag_1 is not None:
-            k = math.floor(min(lag_0, lag_1) * rate)
-            if k != self._grid_k:
-                self._grid_k = k
-                crossed = True
-        if crossed and self._batch_s > 0.0 and self._pend_n < MAX_PENDING_SAMPLES:
-            # [zenoh] publish_batch_s: outputs wait until this much sample time has passed since the last feed
-            t_new = max(t for t in self._newest if t is not None)
-            if self._t_fed is not None and t_new - self._t_fed < self._batch_s:
-                crossed = False
-            else:
-                self._t_fed = t_new
-        if not crossed:
-            return []
-        if len(self._pend) == 1:
-            t_s, wheel_index, gyro = self._pend[0]
-        else:
-            t_s = np.concatenate([p[0] for p in self._pend])
-            wheel_index = np.concatenate([p[1] for p in self._pend])
-            gyro = np.concatenate([p[2] for p in self._pend])
-        self._pend.clear()
-        self._pend_n = 0
-        self.pipeline_feeds += 1
-        result = self.odometry.feed(t_s, wheel_index, gyro)
+        left, right, odom, events = done
+        if events is not None:
+            self._log_events(events)
         outputs: list[Output] = []
-        for name, batch in result.speeds.items():
-            outputs.extend(self._speed_outputs(t_host, name, batch))
-        odom = result.odom
-        if len(odom.t):
+        if left:
+            outputs.extend(self._speed_outputs(t_host, self._wheel_list[0], left))
+        if right:
+            outputs.extend(self._speed_outputs(t_host, self._wheel_list[1], right))
+        if odom:
             outputs.extend(self._odometry_outputs(t_host, odom))
             self._odom_for_fusion = odom
         return outputs
+
+    def _clear_stale(self) -> None:
+        """A stale wheel whose samples came back is no longer stale."""
+        for w in self._wheel_list:
+            if w.stale and self.stream.samples(w.index) != w.samples_when_stale:
+                w.stale = False
+                self._stale_wheels -= 1
+                log.info("wheel samples again", extra={"wheel": w.name})
+
+    @staticmethod
+    def _log_events(events: list[dict[str, Any]]) -> None:
+        """Radio gaps and node resets of a chunk (counted and kept by the stream) into the log."""
+        for ev in events:
+            wheel = WHEEL_NAMES[ev["wheel"]]
+            if ev["kind"] == "gap":
+                log.debug("radio gap", extra={"wheel": wheel, "lost": ev["lost"]})
+            else:
+                log.warning("wheel node reset", extra={"wheel": wheel, "node": ev["node"]})
 
     def _fuse_odometry(self, t_host: float, _data: bytes = b"") -> list[Output]:
         """Stage 2 of a wheel chunk: the propagated pose when one is due ([zenoh] pose_rate_hz).
@@ -327,7 +225,7 @@ class GatewayCore:
         if odom is None:
             return []
         self._odom_pending.append(odom)
-        t_last = float(odom.t[-1])
+        t_last = float(odom[-1][0])
         if self._last_pose_t is None or t_last - self._last_pose_t >= self._pose_period_s:
             self._flush_odometry()
             pose = self.fusion.pose_at(t_last)
@@ -337,153 +235,74 @@ class GatewayCore:
         return []
 
     def hold_until(self) -> float | None:
-        """Host time before which no wheel bytes can complete an output, less `WAKE_MARGIN_S`; None: unknown.
+        """Host time before which no wheel bytes can complete an output, less a wake-up margin; None: unknown.
 
         Mapped sample times are a lower envelope of arrival times (`timesync`), so the packet that carries the
         first sample past the next speed-interval edge (t_j + T/2) of a wheel, or past the next odometry grid
         point t_j of the lagging wheel, cannot arrive before that edge. The serial reader may sleep until then
         and take the frames that came meanwhile in one read: the output is as early as before, for fewer reads
-        (each read of a pty or USB port costs a wake-up). A wheel more than `HOLD_LAG_S` behind the other
-        (silent, or resynchronising) does not count; no wheel known: None (read at once)."""
-        rate = self._output_rate_hz
-        n0, n1 = self._newest
-        if n0 is None and n1 is None:
-            return None
-        lead = max(t for t in (n0, n1) if t is not None)
-        due = math.inf
-        edges = [None if k is None else (k + 0.5) / rate for k in self._edge_k]
-        if n0 is not None and n1 is not None and self._grid_k is not None and abs(n0 - n1) <= HOLD_LAG_S:
-            i_lag = 0 if n0 <= n1 else 1
-            t_grid = (self._grid_k + 1) / rate
-            e = edges[i_lag]
-            edges[i_lag] = t_grid if e is None else min(e, t_grid)
-        for t_new, edge, packet_s in zip((n0, n1), edges, self._packet_s, strict=True):
-            if t_new is None or edge is None or lead - t_new > HOLD_LAG_S:
-                continue
-            if packet_s is not None and edge > t_new:
-                # the first sample past the edge comes in the first packet whose last sample is past it
-                edge = t_new + math.ceil((edge - t_new) / packet_s - 1e-6) * packet_s
-            due = min(due, edge)
-        return due - WAKE_MARGIN_S if math.isfinite(due) else None
+        (each read of a pty or USB port costs a wake-up). A wheel well behind the other (silent, or
+        resynchronising) does not count; no wheel known: None (read at once). Computed by
+        `speedcore.WheelStream.hold_until` (constants in ``speedcore.STREAM_CONSTANTS``)."""
+        return self.stream.hold_until()  # type: ignore[no-any-return]
 
     def _flush_odometry(self) -> None:
         """Hand the dead reckoning held for the fusion over to it (before a pose, a fix or diagnostics)."""
         pend = self._odom_pending
         if pend:
-            batch = pend[0] if len(pend) == 1 else self._pipeline.OdometryBatch.concat(pend)
+            rows = pend[0] if len(pend) == 1 else [r for rows in pend for r in rows]
             pend.clear()
-            self.fusion.add_odometry(batch)
+            # rows of (t, x_m, y_m, yaw_enu, v_m_s, yaw_rate_rad_s, s_left_m, s_right_m); None (non-finite) -> NaN
+            cols = np.array(rows, dtype=np.float64).T.copy()
+            self.fusion.add_odometry(self._pipeline.OdometryBatch(*cols))
 
-    def _events(
-        self,
-        t_host: float,
-        events: list[dict[str, Any]],
-        nodes: Any,
-        t_node: Any,
-        t_s: Any,
-        before: dict[str, float | None],
-    ) -> None:
-        """Decoder events of this chunk: radio gaps (reported with host times), node resets, status packets."""
-        for ev in events:
-            kind = ev.get("kind")
-            if kind == "receiver_status":
-                self.receiver_status = {k: v for k, v in ev.items() if k != "kind"}
-                continue
-            node = ev.get("node")
-            w = self._wheel_of_node(int(node)) if node is not None else None
-            if w is None:
-                continue
-            if kind == "gap":
-                lost = int(ev.get("lost", 0))
-                w.lost_packets += lost
-                w.lost_unreported += lost
-                w.gap_events += 1
-                # the gap runs from this node's last sample before it to its first packet after it
-                clock = self.clocks.get(int(node))  # type: ignore[arg-type]
-                t_after = ev.get("t_node_s")
-                t_end = (
-                    clock.sync.map(float(t_after))
-                    if clock is not None and clock.sync.ready and t_after is not None
-                    else None
-                )
-                t_start = before[w.name]
-                if t_after is not None:
-                    earlier = (nodes == node) & (t_node < float(t_after))
-                    if earlier.any():
-                        t_start = float(t_s[earlier].max())
-                w.gaps.append({"t_start": _f(t_start), "t_end": _f(t_end), "lost": lost, "t_host": t_host})
-                log.debug("radio gap", extra={"wheel": w.name, "lost": lost})
-            elif kind == "reset":
-                w.resets += 1
-                log.warning("wheel node reset", extra={"wheel": w.name, "node": node})
-            elif kind == "node_status":
-                w.status = {k: v for k, v in ev.items() if k not in ("kind", "node")}
-
-    def _speed_outputs(self, t_host: float, name: str, batch: Any) -> list[Output]:
-        w = self.wheels[name]
-        if len(batch.t) == 0:
-            return []
-        key = f"wheels/{name}/speed"
-        out: list[Output] = []
-        # .tolist(): plain Python floats for JSON in one pass (NaN becomes None in _f)
-        for t, omega, bias, speed in zip(
-            *(
-                np.asarray(a, dtype=np.float64).tolist()
-                for a in (batch.t, batch.omega_rad_s, batch.bias_rad_s, batch.speed_m_s)
-            ),
-            strict=True,
-        ):
-            lost, w.lost_unreported = w.lost_unreported, 0
-            out.append(
-                self._out(
-                    key,
-                    {
-                        "t": _f(t),
-                        "t_host": t_host,
-                        "wheel": name,
-                        "omega_rad_s": _f(omega),
-                        "bias_rad_s": _f(bias),
-                        "speed_m_s": _f(speed),
-                        "lost_packets": lost,
-                    },
-                )
+    def _speed_outputs(self, t_host: float, w: _WheelState, rows: list[tuple[Any, ...]]) -> list[Output]:
+        """One message per speed row (t, omega_rad_s, bias_rad_s, speed_m_s, lost_packets) of the stream; the
+        stream already made the values JSON-safe (None for NaN) and put the packets lost since the previous
+        message into the first row."""
+        key, name, out_ = w.key, w.name, self._out
+        out = [
+            out_(
+                key,
+                {
+                    "t": t,
+                    "t_host": t_host,
+                    "wheel": name,
+                    "omega_rad_s": omega,
+                    "bias_rad_s": bias,
+                    "speed_m_s": speed,
+                    "lost_packets": lost,
+                },
             )
+            for t, omega, bias, speed, lost in rows
+        ]
         w.outputs.add(len(out))
-        last = out[-1][1]
-        w.last_bias, w.last_speed = last["bias_rad_s"], last["speed_m_s"]
+        last = rows[-1]
+        w.last_bias, w.last_speed = last[2], last[3]
         return out
 
-    def _odometry_outputs(self, t_host: float, odom: Any) -> list[Output]:
-        cols = (
-            odom.t,
-            odom.x_m,
-            odom.y_m,
-            odom.yaw_enu,
-            odom.v_m_s,
-            odom.yaw_rate_rad_s,
-            odom.s_left_m,
-            odom.s_right_m,
-        )
+    def _odometry_outputs(self, t_host: float, rows: list[tuple[Any, ...]]) -> list[Output]:
+        """One message per odometry row (t, x_m, y_m, yaw_enu, v_m_s, yaw_rate_rad_s, s_left_m, s_right_m)."""
         frame = "utm" if self.anchored else "local"
-        out: list[Output] = []
-        for t, x, y, yaw, v, r, sl, sr in zip(*(np.asarray(c, dtype=np.float64).tolist() for c in cols), strict=True):
-            out.append(
-                self._out(
-                    "odometry",
-                    {
-                        "t": _f(t),
-                        "t_host": t_host,
-                        "x_m": _f(x),
-                        "y_m": _f(y),
-                        "yaw_enu": _f(yaw),
-                        "v_m_s": _f(v),
-                        "yaw_rate_rad_s": _f(r),
-                        "s_left_m": _f(sl),
-                        "s_right_m": _f(sr),
-                        "frame": frame,
-                    },
-                )
+        out_ = self._out
+        out = [
+            out_(
+                "odometry",
+                {
+                    "t": t,
+                    "t_host": t_host,
+                    "x_m": x,
+                    "y_m": y,
+                    "yaw_enu": yaw,
+                    "v_m_s": v,
+                    "yaw_rate_rad_s": r,
+                    "s_left_m": sl,
+                    "s_right_m": sr,
+                    "frame": frame,
+                },
             )
+            for t, x, y, yaw, v, r, sl, sr in rows
+        ]
         self.odom_rate.add(len(out))
         return out
 
@@ -607,11 +426,16 @@ class GatewayCore:
         return self._guard(lambda t, _data: self._tick(t), t_host, b"")
 
     def _tick(self, t_host: float) -> list[Output]:
-        for w in self.wheels.values():
-            ref = w.last_arrival if w.last_arrival is not None else self._t_first
-            if ref is not None and t_host - ref > STALE_AFTER_S and not w.stale:
+        for w in self._wheel_list:
+            if w.stale:
+                continue
+            last_arrival = self.stream.wheel(w.index)["last_arrival"]
+            ref = last_arrival if last_arrival is not None else self._t_first
+            if ref is not None and t_host - ref > STALE_AFTER_S:
                 w.stale = True
                 w.stale_events += 1
+                w.samples_when_stale = self.stream.samples(w.index)
+                self._stale_wheels += 1
                 log.warning("wheel stale: no samples", extra={"wheel": w.name, "age_s": t_host - ref})
         return [self._out("diagnostics", self.diagnostics(t_host))]
 
@@ -632,24 +456,25 @@ class GatewayCore:
     def diagnostics(self, t_host: float) -> dict[str, Any]:
         """The core's diagnostics (pure): rates, decoder counters, lost packets, gaps, biases, clocks, GPS."""
         wheels: dict[str, Any] = {}
-        for w in self.wheels.values():
-            clock = self.clocks.get(w.node)
+        for w in self._wheel_list:
+            s = self.stream.wheel(w.index)
+            w.samples.add(s["samples"] - w.samples.total)
             wheels[w.name] = {
-                "node": w.node,
-                "samples": w.samples.total,
+                "node": s["node"],
+                "samples": s["samples"],
                 "sample_rate_hz": w.samples.rate(t_host),
                 "speed_rate_hz": w.outputs.rate(t_host),
-                "lost_packets": w.lost_packets,
-                "gap_events": w.gap_events,
-                "gaps": list(w.gaps),
-                "node_resets": w.resets,
+                "lost_packets": s["lost_packets"],
+                "gap_events": s["gap_events"],
+                "gaps": s["gaps"],
+                "node_resets": s["node_resets"],
                 "bias_rad_s": w.last_bias,
                 "speed_m_s": w.last_speed,
-                "last_sample_age_s": None if w.last_arrival is None else t_host - w.last_arrival,
+                "last_sample_age_s": None if s["last_arrival"] is None else t_host - s["last_arrival"],
                 "stale": w.stale,
                 "stale_events": w.stale_events,
-                "clock": None if clock is None else {**clock.sync.state(), "clamped": clock.clamped},
-                "status": w.status,
+                "clock": s["clock"],
+                "status": s["status"],
             }
         fix = self.last_fix or {}
         head = self.last_heading
@@ -658,10 +483,9 @@ class GatewayCore:
             "t_host": t_host,
             "uptime_s": None if self._t_first is None else t_host - self._t_first,
             "wheels": wheels,
-            "decoder": dict(self.decoder.stats),
-            "receiver": self.receiver_status,
-            "unknown_node_samples": self.unknown_node_samples,
-            "pipeline_feeds": self.pipeline_feeds,
+            "decoder": self.stream.decoder_stats,
+            "receiver": self.stream.receiver_status,
+            "unknown_node_samples": self.stream.unknown_node_samples,
             "odometry": {
                 "rate_hz": self.odom_rate.rate(t_host),
                 "anchored": self.anchored,

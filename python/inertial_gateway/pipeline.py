@@ -277,6 +277,12 @@ class OdometryPipeline:
         self._core = speedcore.OdometryPipeline(left, right, vehicle.track_width_m)
         self._origin = (0.0, 0.0, 0.0)
 
+    @property
+    def core(self) -> speedcore.OdometryPipeline:
+        """The Rust pipeline behind this one, for `speedcore.WheelStream` (the daemon's wheel path feeds it
+        directly; `set_origin` and `diagnostics` here keep working on it)."""
+        return self._core
+
     def set_origin(self, x_m: float, y_m: float, yaw_enu: float) -> None:
         """Anchor dead reckoning: before any output the track starts at this pose; afterwards the current pose
         (at the last output) is replaced by it and dead reckoning continues from there."""

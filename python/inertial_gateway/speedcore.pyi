@@ -328,3 +328,101 @@ class OdometryPipeline:
     @property
     def pose(self) -> tuple[float, float, float]:
         """Current dead-reckoned pose (x_m, y_m, yaw_enu)."""
+
+# ------------------------------------------------------------------------------------ clocks and wheel stream
+
+class ClockSync:
+    """Online lower-envelope estimate of ``t_host = a + (1 + d) * t_node`` for one clock from (arrival host time,
+    newest node sample time) pairs (crates/speedcore/src/clock.rs; timesync.ClockSync wraps it). ParameterError
+    unless bin_s > 0, window_s >= 2 bin_s, reset_threshold_s > 0, max_drift > 0."""
+
+    def __init__(
+        self, bin_s: float = 1.0, window_s: float = 30.0, reset_threshold_s: float = 0.5, max_drift: float = 500e-6
+    ) -> None: ...
+    def update(self, t_host: float, t_node_s: float) -> None:
+        """Add one pair (a pair far off the line restarts the estimate, counted in ``resets``)."""
+    def map(self, t_node_s: float) -> float:
+        """Host time of a node time with the current line (RuntimeError before the first pair)."""
+    def map_array(self, t_node_s: npt.ArrayLike) -> F64:
+        """Host times of node times with the current line (RuntimeError before the first pair)."""
+    @property
+    def fit(self) -> tuple[float, float, float] | None:
+        """The current line (offset_s, drift, t_ref_s): t_host = t_node + offset_s + drift (t_node - t_ref_s)."""
+    @property
+    def ready(self) -> bool: ...
+    @property
+    def resets(self) -> int: ...
+    @property
+    def pairs(self) -> int: ...
+    @property
+    def settings(self) -> tuple[float, float, float, float]:
+        """(bin_s, window_s, reset_threshold_s, max_drift)."""
+    def state(self) -> dict[str, Any]:
+        """offset_s (at the newest node time), drift_ppm, bins, jitter_s, pairs, resets."""
+
+class MonotonicMapper:
+    """Maps one source's node times through ``sync`` (shared, not copied) so that they never go back: a time that
+    would is held at the previous one plus ``min_step_s`` (counted in ``clamped``); a restart of ``sync`` forgets
+    the order."""
+
+    def __init__(self, sync: ClockSync, min_step_s: float = 1e-6) -> None: ...
+    def update(self, t_host: float, t_node_s: float) -> None:
+        """``sync.update`` plus the order bookkeeping."""
+    def map_array(self, t_node_s: npt.ArrayLike) -> F64:
+        """Host times of node times in stream order (RuntimeError before the first pair)."""
+    @property
+    def sync(self) -> ClockSync: ...
+    @property
+    def clamped(self) -> int: ...
+    @property
+    def min_step_s(self) -> float: ...
+
+SpeedRow: TypeAlias = tuple[float | None, float | None, float | None, float | None, int]
+OdometryRow: TypeAlias = tuple[
+    float | None, float | None, float | None, float | None, float | None, float | None, float | None, float | None
+]
+
+class WheelStream:
+    """The daemon's wheel path per serial chunk (crates/speedcore/src/stream.rs): frame decoder, one clock mapper
+    per wheel node (ClockSync defaults, min step 1 us), gap/reset/status bookkeeping, and ``pipeline`` fed with
+    both wheels' samples on every chunk. ``pipeline`` is shared, not copied: its owner keeps anchoring it
+    (set_origin) and reading its diagnostics. Samples of other nodes are counted (``unknown_node_samples``), not
+    fed. ``publish_batch_s`` > 0 holds the outputs until a chunk completes one at least that much sample time
+    after the previous release. Outputs are a pure function of the (t_host, bytes) sequence."""
+
+    def __init__(
+        self, pipeline: OdometryPipeline, left_node: int, right_node: int, publish_batch_s: float = 0.0
+    ) -> None: ...
+    def feed(
+        self, t_host: float, data: bytes | bytearray
+    ) -> tuple[list[SpeedRow], list[SpeedRow], list[OdometryRow], list[dict[str, Any]] | None] | None:
+        """One chunk that arrived at ``t_host``. None when it completed nothing and revealed no gap or reset; else
+        (left speed rows, right speed rows, odometry rows, events): speed rows (t, omega_rad_s, bias_rad_s,
+        speed_m_s, lost_packets: lost since the previous row, on the first row of a chunk), odometry rows (t, x_m,
+        y_m, yaw_enu, v_m_s, yaw_rate_rad_s, s_left_m, s_right_m), non-finite values as None; events None or a
+        list of {"kind": "gap", "wheel" (0/1), "node", "lost", "t_start", "t_end"} and {"kind": "reset", "wheel",
+        "node", "t_node_s"}. The GIL is released for chunks of 16 KiB or more."""
+    def hold_until(self) -> float | None:
+        """Host time before which no chunk can complete an output, less STREAM_CONSTANTS["WAKE_MARGIN_S"]; None
+        before any wheel sample. A wheel more than HOLD_LAG_S behind the other does not count."""
+    def wheel(self, index: int) -> dict[str, Any]:
+        """Wheel 0 (left) or 1 (right): node, samples, last_arrival, last_sample_t, lost_packets, gap_events, gaps
+        (the newest MAX_GAPS_REPORTED as {t_start, t_end, lost, t_host}), node_resets, status (the last node
+        STATUS: seq, t_node_s, t_rx_s, battery_mv, reset_count, reset_cause, sensor_id, tx_failures,
+        fifo_overflows, fw_version; or None), clock (ClockSync.state plus clamped, or None)."""
+    def samples(self, index: int) -> int:
+        """Samples of wheel ``index`` so far."""
+    def clock_fit(self, index: int) -> tuple[float, float, float] | None:
+        """Wheel ``index``'s clock line (offset_s, drift, t_ref_s), None before its first sample."""
+    @property
+    def decoder_stats(self) -> dict[str, int]:
+        """As FrameDecoder.stats."""
+    @property
+    def receiver_status(self) -> dict[str, int] | None:
+        """The last RECEIVER_STATUS (uptime_ms, packets_rx, rx_overflows, serial_drops, bad_packets, fw_version,
+        channel), or None."""
+    @property
+    def unknown_node_samples(self) -> int: ...
+
+STREAM_CONSTANTS: dict[str, float | int]
+"""MAX_GAPS_REPORTED, MAX_HELD_SAMPLES, WAKE_MARGIN_S, HOLD_LAG_S (crates/speedcore/src/stream.rs)."""

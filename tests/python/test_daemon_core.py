@@ -14,6 +14,7 @@ from test_daemon_feed import LAT0, LON0, ODR_HZ, RADIUS_M, _dm, distance_m, nmea
 from inertial_gateway.config import parse_gateway
 from inertial_gateway.daemon import GatewayCore
 from inertial_gateway.speedcore import FrameEncoder
+from inertial_gateway.timesync import ClockFit
 
 HOST0 = 1.75e9
 PERIOD = 4 / ODR_HZ
@@ -143,7 +144,9 @@ def test_node_clocks_mapped_onto_host_time(normal_run: Any) -> None:
     # seconds and drift by 65 ppm against each other, and the latency jitters by ~1 ms.
     for node, t0_us, drift in ((0, 2_000_000, 40e-6), (1, 9_000_000, -25e-6)):
         s = 7.5
-        mapped = core.clocks[node].sync.map(t0_us * 1e-6 + s * (1 + drift) + 3 / ODR_HZ)
+        fit = core.stream.clock_fit(node)  # wheel index = node id in this config
+        assert fit is not None
+        mapped = ClockFit(*fit).map(t0_us * 1e-6 + s * (1 + drift) + 3 / ODR_HZ)
         assert mapped - (HOST0 + s + 3 / ODR_HZ) == pytest.approx(0.002, abs=2e-4)
 
 
@@ -209,20 +212,53 @@ def test_stale_wheel_and_unknown_node() -> None:
     assert not math.isnan(diags[-1]["wheels"]["left"]["speed_m_s"])
 
 
-def test_deferred_pipeline_feeds_give_the_same_outputs_in_the_same_chunks() -> None:
+def test_outputs_do_not_depend_on_how_the_reads_split_the_byte_stream() -> None:
+    """Each wheel read split in two at the same arrival time, the cut inside its first frame (so that the frame
+    completes in the second part, as when a read ends mid-frame): every output identical and published by the part
+    that completes it. A cut anywhere else gives the node clocks other (arrival, newest sample) pairs, hence
+    sample times moved by microseconds: the same outputs on the same grid, values within a tolerance."""
     inputs = make_inputs(5.0, seed=3)
-    runs = []
-    for defer in (False, True):
-        core = GatewayCore(_cfg(), defer_pipeline=defer)
-        per_chunk = []
-        for ch, t, data in inputs:
+    rng = np.random.default_rng(11)
+    inside: list[tuple[str, float, bytes]] = []
+    anywhere: list[tuple[str, float, bytes]] = []
+    for ch, t, data in inputs:
+        if ch != "wheels":
+            inside.append((ch, t, data))
+            anywhere.append((ch, t, data))
+            continue
+        cut = int(rng.integers(1, data.index(0) + 1))
+        inside += [(ch, t, data[:cut]), (ch, t, data[cut:])]
+        cut = int(rng.integers(0, len(data) + 1))
+        anywhere += [(ch, t, data[:cut]), (ch, t, data[cut:])]
+
+    def per_read(feed: list[tuple[str, float, bytes]], merge: bool) -> list[list[str]]:
+        core = GatewayCore(_cfg())
+        out: list[list[str]] = []
+        for i, (ch, t, data) in enumerate(feed):
             outs = core.on_wheel_bytes(t, data) if ch == "wheels" else core.on_gps_bytes(t, data)
-            per_chunk.append([json.dumps(o, sort_keys=True) for o in outs])
-        runs.append((per_chunk, core.pipeline_feeds))
-    (eager, n_eager), (deferred, n_deferred) = runs
-    assert eager == deferred  # every output identical and published on the same chunk
-    assert sum(len(c) for c in eager) > 1500
-    assert n_deferred < 0.6 * n_eager, (n_deferred, n_eager)
+            dumped = [json.dumps(o, sort_keys=True) for o in outs]
+            if merge and ch == "wheels" and i + 1 < len(feed) and feed[i + 1][:2] == (ch, t):
+                out.append(dumped)  # first part of a split read: joined with the second below
+            elif merge and ch == "wheels" and i > 0 and feed[i - 1][:2] == (ch, t) and out:
+                out[-1] = out[-1] + dumped
+            else:
+                out.append(dumped)
+        return out
+
+    whole = per_read(inputs, merge=False)
+    assert sum(len(c) for c in whole) > 1500
+    assert per_read(inside, merge=True) == whole
+    a = _keyed(run_core(GatewayCore(_cfg()), inputs, tick_s=100.0))
+    b = _keyed(run_core(GatewayCore(_cfg()), anywhere, tick_s=100.0))
+    t_end = inputs[-1][1] - 0.1
+    for key, field in (("wheels/left/speed", "speed_m_s"), ("wheels/right/speed", "speed_m_s"), ("odometry", "v_m_s")):
+        # after the first clock fits (the very first pairs differ most), up to the last complete outputs
+        ra = {r["t"]: r[field] for r in a[key] if HOST0 + 1.0 < r["t"] < t_end}
+        rb = {r["t"]: r[field] for r in b[key] if HOST0 + 1.0 < r["t"] < t_end}
+        assert ra.keys() == rb.keys() and len(ra) > 350, (key, len(ra), len(rb))
+        va = np.array([ra[t] for t in ra], dtype=float)
+        vb = np.array([rb[t] for t in ra], dtype=float)
+        assert np.allclose(va, vb, atol=2e-3, equal_nan=True), np.nanmax(np.abs(va - vb))
 
 
 def test_hold_until_is_a_lower_bound_of_the_next_output() -> None:

@@ -4,6 +4,7 @@ use pyo3::prelude::*;
 mod errors;
 mod estimators;
 mod pipeline;
+mod stream;
 mod wire;
 
 #[pymodule]
@@ -13,5 +14,6 @@ fn speedcore(m: &Bound<'_, PyModule>) -> PyResult<()> {
     wire::register(m)?;
     estimators::register(m)?;
     pipeline::register(m)?;
+    stream::register(m)?;
     Ok(())
 }

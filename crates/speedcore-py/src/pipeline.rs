@@ -213,7 +213,7 @@ impl PyWheelPipeline {
 /// Both wheels (copies of two fresh WheelPipelines) and dead reckoning (eq. 16) on the common output grid.
 #[pyclass(name = "OdometryPipeline", module = "inertial_gateway.speedcore")]
 pub struct PyOdometryPipeline {
-    inner: OdometryPipeline,
+    pub(crate) inner: OdometryPipeline,
     out: PipelineOutputs,
 }
 

@@ -149,13 +149,7 @@ impl PyFrameDecoder {
                     d.set_item("seq", seq)?;
                     d.set_item("t_node_s", t_node_s)?;
                     d.set_item("t_rx_s", t_rx_s)?;
-                    d.set_item("battery_mv", s.battery_mv)?;
-                    d.set_item("reset_count", s.reset_count)?;
-                    d.set_item("reset_cause", s.reset_cause)?;
-                    d.set_item("sensor_id", s.sensor_id)?;
-                    d.set_item("tx_failures", s.tx_failures)?;
-                    d.set_item("fifo_overflows", s.fifo_overflows)?;
-                    d.set_item("fw_version", s.fw_version)?;
+                    set_node_status(&d, &s)?;
                 }
                 Event::ReceiverStatus(s) => {
                     d.set_item("kind", "receiver_status")?;
@@ -362,4 +356,15 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(encode_receiver_status_py, m)?)?;
     m.add_function(wrap_pyfunction!(crc16_ccitt_py, m)?)?;
     Ok(())
+}
+
+/// The fields of a node STATUS packet (docs/protocol.md) into an event dict.
+pub(crate) fn set_node_status(d: &Bound<'_, PyDict>, s: &NodeStatus) -> PyResult<()> {
+    d.set_item("battery_mv", s.battery_mv)?;
+    d.set_item("reset_count", s.reset_count)?;
+    d.set_item("reset_cause", s.reset_cause)?;
+    d.set_item("sensor_id", s.sensor_id)?;
+    d.set_item("tx_failures", s.tx_failures)?;
+    d.set_item("fifo_overflows", s.fifo_overflows)?;
+    d.set_item("fw_version", s.fw_version)
 }

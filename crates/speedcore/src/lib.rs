@@ -2,6 +2,8 @@
 //!
 //! - [`protocol`], [`decoder`], [`encoder`]: the wire protocol of `docs/protocol.md` (radio packets inside
 //!   COBS-framed, CRC-16 checked serial frames) and a streaming decoder that never panics on input bytes.
+//! - [`clock`], [`stream`]: node clocks onto host time (lower-envelope fit) and the daemon's whole wheel path per
+//!   serial chunk (decode, map, pipeline, gap events, next-output bound).
 //! - [`pipeline`]: the streaming per-wheel estimation and dead reckoning of the daemon and offline processing.
 //! - [`noise`], [`bias_init`], [`kalman_rate`], [`rls_rate`], [`odometry`]: the estimators of section III of
 //!   Shah et al. (static bias KF, eqs. 1-3; 2-state KF, eqs. 4-12; RLS, eqs. 13-14) and dead reckoning (eq. 16).
@@ -16,10 +18,12 @@ pub mod encoder;
 pub mod protocol;
 
 pub mod bias_init;
+pub mod clock;
 pub mod kalman_rate;
 pub mod noise;
 pub mod odometry;
 pub mod pipeline;
 pub mod rls_rate;
+pub mod stream;
 
 pub use error::{Error, Result};
