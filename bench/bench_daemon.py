@@ -8,8 +8,8 @@ fusion and recording) reads them with pyserial and publishes over Zenoh on 127.0
 client) stamps every sample with time.time() on arrival. Both clocks are the same host CLOCK_REALTIME.
 
 Latency of a speed message ("frame"): its payload's ``t_host`` is the arrival time of the serial chunk that
-produced it; the last frame whose write started before that arrival is the frame that completed the chunk, and the
-latency is the subscriber's receive time minus the start of that frame's write (the bytes are in the pty a few us
+produced it; the last frame of that wheel's node whose write started before that arrival is the frame that
+completed the output, and the latency is the subscriber's receive time minus the start of that frame's write (the bytes are in the pty a few us
 later; the end of the write is no reference: a woken reader often preempts the writer inside os.write, so the
 writer's clock after the write can be later than the whole daemon path). "age": receive time minus the end of the
 output's averaging interval (the data's age, including the filling of a 4-sample radio packet).
@@ -121,12 +121,19 @@ level = "warning"
 
 
 def _latencies(
-    frames_log: Path, sub_out: Path, keys: tuple[str, ...], t_from: float, t_to: float
+    frames_log: Path, sub_out: Path, keys: tuple[str, ...], t_from: float, t_to: float, per_node: bool
 ) -> tuple[np.ndarray, ...]:
-    """Per speed message received in [t_from, t_to): (frame -> subscriber, interval end -> subscriber) in s."""
+    """Per speed message received in [t_from, t_to): (frame -> subscriber, interval end -> subscriber) in s.
+
+    ``per_node``: a wheel's speed is completed by a frame of its own node (left 0, right 1), so its reference is
+    the last frame of that node written before the chunk arrived (not a later frame of the other node read in
+    the same chunk); otherwise (the relay) the last frame of any node."""
     frames = [json.loads(line) for line in frames_log.read_text().splitlines() if line.startswith("[")]
     frames.sort()
-    t_start = np.array([f[0] for f in frames])
+    starts = {None: np.array([f[0] for f in frames])}
+    if per_node:
+        starts.update({node: np.array([f[0] for f in frames if f[2] == node]) for node in (0, 1)})
+    node_of_key = {"wheels/left/speed": 0, "wheels/right/speed": 1}
     lat, age = [], []
     for line in sub_out.read_text().splitlines():
         try:
@@ -136,6 +143,7 @@ def _latencies(
         if s.get("k") not in keys or not t_from <= s["tr"] < t_to:
             continue
         p = json.loads(s["p"])
+        t_start = starts[node_of_key.get(s["k"]) if per_node else None]
         i = bisect.bisect_right(t_start, p["t_host"]) - 1
         if i >= 0:
             lat.append(s["tr"] - t_start[i])
@@ -226,7 +234,7 @@ def run_once(args: argparse.Namespace, relay: bool, batch_s: float = 0.0) -> dic
             feeder.stdin.flush()
             feeder.wait(timeout=10)
             t_stop = time.time()
-            lat, age = _latencies(frames_log, sub_out, keys, t_window, t_stop)
+            lat, age = _latencies(frames_log, sub_out, keys, t_window, t_stop, per_node=not relay)
             n_window = 0
             for line in sub_out.read_text().splitlines():
                 if '"k": "wheels/left/speed"' in line:
