@@ -126,7 +126,7 @@ class FusionConfig:
     """GTSAM fusion (paper section IV)."""
 
     mode: str = "online"  # "online" (fixed-lag smoother) or "paper" (batch Gauss-Newton)
-    odom_noise_frac: float = 0.10
+    odom_noise_frac: float = 0.10  # of the increment (paper section IV)
     odom_noise_floor_m: float = 0.02
     odom_noise_floor_rad: float = 0.002
     gps_sigma_m: float = 5.0
@@ -138,6 +138,26 @@ class FusionConfig:
     gate_sigma: float = 5.0
     lag_s: float = 30.0
     calibrate: bool = False
+    # odometry noise of the online (GPS-rate) graph: fraction of the increment
+    online_odom_noise_frac: float = 0.10
+    odom_noise_yaw_rad_rtm: float = 0.01  # yaw random walk per sqrt(metre) driven (slip, gyro bias drift)
+    gps_wander_state: bool = False  # a Gauss-Markov GPS wander state (per axis) in the graphs
+    gps_wander_m: float = 3.0  # its stationary sigma per axis (m)
+    gps_wander_tau_s: float = 60.0  # its correlation time (s)
+    # online (with the wander state): yaw drift states of the odometry, per metre (wheel radius difference) and
+    # per second (gyro bias difference): prior sigma and random walk
+    yaw_drift_prior_rad_m: float = 0.02
+    yaw_drift_rw_rad_m_rtm: float = 1e-5
+    gyro_drift_prior_rad_s: float = 0.005
+    gyro_drift_rw_rad_s_rts: float = 5e-5
+    heading_dt_s: float = 1.0  # one compass factor and offset variable per this many seconds
+    heading_offset_rw_deg_rthz: float = 0.2  # random walk of the compass offset (deg/sqrt(s))
+    init_yaw_sigma_rad: float = 0.05  # start the smoother once the alignment gives yaw to this sigma
+    init_buffer_s: float = 120.0  # fixes kept for the (re-)initialisation alignment
+    gate_reset_s: float = 10.0  # every fix gated out this long: re-initialise
+    max_extrapolation_s: float = 1.0  # odometry may lag a fix by this much (extrapolated at the last velocity)
+    calib_odom_noise_frac: float = 0.005  # odometry noise in the calibration graph (systematic errors are states)
+    calib_odom_noise_yaw_rad_rtm: float = 0.001
 
 
 @dataclass(frozen=True)
@@ -203,6 +223,22 @@ _CHECKS: dict[str, dict[str, Check]] = {
         "robust": _one_of("huber", "cauchy", "none"),
         "gate_sigma": _positive,
         "lag_s": _positive,
+        "online_odom_noise_frac": _positive,
+        "odom_noise_yaw_rad_rtm": _non_negative,
+        "gps_wander_m": _positive,
+        "gps_wander_tau_s": _positive,
+        "yaw_drift_prior_rad_m": _positive,
+        "yaw_drift_rw_rad_m_rtm": _non_negative,
+        "gyro_drift_prior_rad_s": _positive,
+        "gyro_drift_rw_rad_s_rts": _non_negative,
+        "heading_dt_s": _in_range(0.05, 60.0),
+        "heading_offset_rw_deg_rthz": _positive,
+        "init_yaw_sigma_rad": _in_range(0.001, 1.0),
+        "init_buffer_s": _in_range(5.0, 3600.0),
+        "gate_reset_s": _positive,
+        "max_extrapolation_s": _non_negative,
+        "calib_odom_noise_frac": _positive,
+        "calib_odom_noise_yaw_rad_rtm": _non_negative,
     },
     "record": {"chunk_s": _positive},
     "logging": {"level": _one_of("debug", "info", "warning", "error")},

@@ -4,18 +4,26 @@ The graph (eq. 15: the MAP estimate maximises the product of the factors):
 
 - ``X(k)``: `gtsam.Pose2` states in a local frame (UTM metres minus the first fix, for conditioning). Online, one
   state per GPS fix; in paper mode, one state per odometry sample plus one inserted at each fix's timestamp
-  (Fig. 5: the odometry increment around the fix is split by linear interpolation of the DR poses).
+  (paper Fig. 5: the odometry increment around the fix is split by linear interpolation of the DR poses).
 - `gtsam.BetweenFactorPose2` between successive states: the increment of the dead-reckoning poses of eq. 16
   (``Pose2.between``). Online, the 100 Hz increments between two fixes are pre-integrated into one factor per fix
   (increment composed, covariance propagated through the adjoints), so the graph grows at GPS rate.
-- GPS at each accepted fix, robust (Huber or Cauchy): with the wander state (``gps_bias`` > 0; off by default for now) a
-  `gtsam.CustomFactor` ``t(X(k)) + G(k) - z`` (Jacobians ``[R 0]`` and ``I``), ``G(k)`` a Point2 GPS wander
-  (slow multipath / atmosphere error) per fix state, a first-order Gauss-Markov chain
-  ``G(k) = phi G(k-1) + w``, ``phi = exp(-dt / gps_wander_tau_s)``, ``var(w) = gps_wander_m^2 (1 - phi^2)``
-  per axis, stationary prior ``N(0, gps_wander_m^2)`` on the first; the white part of the fix error is then
-  ``sqrt(sigma^2 - gps_wander_m^2)``. Without it (``gps_bias = 0``) a `gtsam.PoseTranslationPrior2D`
-  (position only, the GPS error treated as white). The mean of the wander over a drive is not observable (a
-  drive of a few correlation times keeps an offset of order ``gps_wander_m`` whatever the estimator).
+- GPS at each accepted fix, robust (Huber or Cauchy), in UTM metres minus the origin, with the GPS wander state
+  (``gps_wander_state = true``; off by default, see below): the fix measures position + ``G(k)``, a Point2 GPS wander (slow
+  multipath / atmosphere error) per fix state, a first-order Gauss-Markov chain ``G(k) = phi G(k-1) + w``,
+  ``phi = exp(-dt / gps_wander_tau_s)``, ``var(w) = gps_wander_m^2 (1 - phi^2)`` per axis, stationary prior
+  ``N(0, gps_wander_m^2)`` on the first; the white part of the fix error is then ``sqrt(sigma^2 -
+  gps_wander_m^2)``. Batch graphs: a `gtsam.CustomFactor` ``t(X(k)) + G(k) - z`` (Jacobians ``[R 0]`` and ``I``)
+  and the G chain beside the X chain. Online, the wander rides on the pose instead: each state is one
+  ``gtsam.Vector7`` (x, y, theta, g_east, g_north, c_d, c_t) so the graph stays one chain (a G chain beside the X
+  chain made iSAM2 re-eliminate much of the window: p99 20 ms instead of 2), with two more odometry states: the
+  yaw drift of eq. 16 per metre driven ``c_d`` (an uncalibrated difference of the wheel radii: 1 % turns a car
+  by 0.4 deg/m) and per second ``c_t`` (a difference of the rim gyros' biases after their standstill
+  initialisation), random walks with priors ``yaw_drift_*`` / ``gyro_drift_*``; the increment's yaw is
+  corrected by ``c_d D + c_t dt``. With ``gps_wander_state = false``: a `gtsam.PoseTranslationPrior2D` (the
+  GPS error treated as white; the fused track then follows the wander). Whatever the estimator, the mean of the
+  wander over a drive is not observable (a drive of T seconds keeps an offset of order
+  ``gps_wander_m / sqrt(T / 2 tau)``), and a causal estimator pays it over the start of a drive.
 - Compass: a `gtsam.CustomFactor` ``wrap(theta(X(k)) + b(B(j)) - z)`` on the rotation, ``B(j)`` a `gtsam.Rot2`
   compass offset (misalignment, magnetic disturbance: about +43 deg on the real WID drive) at heading nodes (one
   per ``heading_dt_s``; the compass samples since the previous node are averaged after removing the DR yaw change,
@@ -29,9 +37,14 @@ The graph (eq. 15: the MAP estimate maximises the product of the factors):
 
 Noise (the same model in every mode):
 
-- Odometry, per component of the increment between two fixes: ``odom_noise_frac`` (10 %, paper) of its absolute
-  value; plus, in quadrature, a random-walk floor so that a still vehicle is not infinitely certain:
-  ``odom_noise_floor_m`` in m/sqrt(s) on x and y, ``odom_noise_floor_rad`` in rad/sqrt(s) on yaw; plus a yaw
+- Odometry, per component of the increment between two fixes: ``odom_noise_frac`` (10 %, paper section IV) of
+  its absolute value (``online_odom_noise_frac`` in the GPS-rate graph of `OnlineFusion`). The defaults are the
+  paper's 10 % with the GPS error taken as white, right for an uncalibrated vehicle and short drives; a calibrated
+  vehicle on long drives does better with 2 % and ``gps_wander_state`` (the rim-gyro odometry is good to ~0.1 %
+  over 30 s once its yaw drift is a state; with 10 % the fused track follows the GPS wander: 0.55-0.62 x raw on
+  the simulator's 20-min drives, 0.14-0.55 with the long-drive profile; on the real 2-min WID drive, radius 2.7 %
+  off, the long-drive profile gives 0.66 x raw online instead of 0.43); plus, in
+  quadrature, a random-walk floor so that a still vehicle is not infinitely certain: ``odom_noise_floor_m`` in m/sqrt(s) on x and y, ``odom_noise_floor_rad`` in rad/sqrt(s) on yaw; plus a yaw
   random walk with distance, ``odom_noise_yaw_rad_rtm`` rad/sqrt(m) (10 % of a yaw increment says nothing on a
   straight road, where a 1 % radius difference turns DR by 0.4 deg/m). Paper mode splits each fix interval's
   variance over its 100 Hz steps in proportion to their length, so that the chain of paper factors and the
@@ -41,6 +54,12 @@ Noise (the same model in every mode):
   farther than ``gate_sigma`` (Mahalanobis, prediction and fix covariances) from the prediction ("gate": its
   state is still added); batch, re-gated on the residuals of a first robust solve.
 - Compass: ``heading_sigma_deg`` per heading node, Huber-robust; offset random walk ``heading_offset_rw_deg_rthz``.
+
+Accuracy on the simulator's long drives (tests/python/test_fusion.py: car x5, 7.6 km, and the Husky loop x8,
+2 km, 22-23 min each, seeds 1-3; GPS 1.5 m white + 3 m / 60 s wander per axis + 15-50 m outliers): the paper
+batch graph 0.24-0.34 x raw GPS RMSE, max error 2.4-4.5 m (the oracle, perfect odometry fitted to the fixes:
+0.10-0.25); the online fixed-lag smoother 0.45-0.55 and real time 0.53-0.65, most of their excess in the first
+minutes (the yaw from the first 100 m of wandering fixes); batch and online then differ by 1.5-2.5 m RMSE.
 
 Online (`OnlineFusion`): GTSAM's `IncrementalFixedLagSmoother` (iSAM2 with marginalisation), lag ``lag_s`` (30 s):
 variables older than the lag are marginalised, so cost and memory per update stay bounded over a drive of any
@@ -53,10 +72,8 @@ smoother restarts from the buffer (counted as "reinit").
 Batch Gauss-Newton (paper mode, calibration) is written out (`_gn`): GTSAM's GaussNewtonOptimizer is 20-50x slower
 per iteration as soon as the graph holds a Python CustomFactor.
 
-Proposed `FusionConfig` keys, read with getattr (defaults in `_DEFAULTS`): heading_dt_s,
-heading_offset_rw_deg_rthz, init_yaw_sigma_rad, init_buffer_s, gate_reset_s, max_extrapolation_s,
-odom_noise_yaw_rad_rtm, calib_odom_noise_frac, calib_odom_noise_yaw_rad_rtm, gps_wander_m, gps_wander_tau_s,
-gps_bias.
+Configuration: every setting is a `FusionConfig` field ([fusion] of gateway.toml; config/gateway.example.toml
+documents each). Odometry input is `pipeline.OdometryBatch` (any object with its attributes is converted).
 """
 
 from __future__ import annotations
@@ -65,7 +82,7 @@ import math
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 import gtsam
@@ -74,6 +91,7 @@ import numpy.typing as npt
 from gtsam.symbol_shorthand import B, C, G, X
 
 from .config import FusionConfig
+from .pipeline import OdometryBatch
 
 _DeadReckoning: Any
 try:  # the re-integration of eq. 16 for calibration; numpy fallback while speedcore lacks it
@@ -85,35 +103,7 @@ F64 = npt.NDArray[np.float64]
 
 _TWO_PI = 2.0 * math.pi
 
-# Proposed FusionConfig keys (read with getattr, so that config.py can add them without a change here).
-_DEFAULTS: dict[str, float] = {
-    "heading_dt_s": 1.0,  # one compass factor (and offset variable) per this many seconds
-    "heading_offset_rw_deg_rthz": 0.2,  # random walk of the compass offset, deg/sqrt(s)
-    "init_yaw_sigma_rad": 0.05,  # start the smoother once the alignment gives yaw to this sigma
-    "init_buffer_s": 120.0,  # fixes kept for the (re-)initialisation alignment
-    "gate_reset_s": 10.0,  # after this long with every fix gated out, re-initialise (divergence)
-    "max_extrapolation_s": 1.0,  # odometry may lag a fix by this much (extrapolated at the last velocity)
-    # yaw random walk per sqrt(metre) driven: differential wheel noise, slip, and an uncalibrated difference of
-    # the two radii (1 % on one wheel turns DR by 0.4 deg/m: with 0.003 the smoother diverges, with 0.01 it
-    # follows GPS; on good odometry the difference is 2 % of RMSE)
-    "odom_noise_yaw_rad_rtm": 0.01,
-    # odometry noise in the calibration graph, where the systematic errors (scales, track) are variables
-    "calib_odom_noise_frac": 0.005,
-    "calib_odom_noise_yaw_rad_rtm": 0.001,
-    # slow GPS error (multipath, atmosphere): per axis, first-order Gauss-Markov with correlation time
-    # gps_wander_tau_s. A Point2 bias state G(k) per fix carries it (gps_bias > 0); it also bounds the
-    # calibration's sigma
-    "gps_wander_m": 2.0,
-    "gps_wander_tau_s": 60.0,
-    # > 0: GPS factors measure position + the wander state G(k); 0 (default for now): position, white GPS
-    "gps_bias": 0.0,
-}
-
 _REJECT_REASONS = ("no_fix", "invalid", "hdop", "out_of_order", "no_odometry", "gate", "init_outlier")
-
-
-def _opt(cfg: FusionConfig, name: str) -> float:
-    return float(getattr(cfg, name, _DEFAULTS[name]))
 
 
 def _wrap(a: Any) -> Any:
@@ -344,7 +334,7 @@ def _step_variances(inc: F64, dt: F64, ref_abs: F64, cfg: FusionConfig, frac: fl
     f = cfg.odom_noise_frac if frac is None else frac
     floor2 = np.array([cfg.odom_noise_floor_m**2, cfg.odom_noise_floor_m**2, cfg.odom_noise_floor_rad**2])
     var = f * f * np.abs(inc) * ref_abs[None, :] + np.maximum(dt, 0.0)[:, None] * floor2[None, :] + 1e-12
-    q = _opt(cfg, "odom_noise_yaw_rad_rtm") if yaw_rad_rtm is None else yaw_rad_rtm
+    q = cfg.odom_noise_yaw_rad_rtm if yaw_rad_rtm is None else yaw_rad_rtm
     var[:, 2] += q * q * np.hypot(inc[:, 0], inc[:, 1])
     return var
 
@@ -391,7 +381,7 @@ def _gps_sigma(cfg: FusionConfig, hdop: float | None) -> float:
 
 
 def _bias_on(cfg: FusionConfig) -> bool:
-    return _opt(cfg, "gps_bias") > 0 and _opt(cfg, "gps_wander_m") > 0
+    return bool(cfg.gps_wander_state) and cfg.gps_wander_m > 0
 
 
 def _white_sigma(cfg: FusionConfig, total_m: float) -> float:
@@ -399,7 +389,7 @@ def _white_sigma(cfg: FusionConfig, total_m: float) -> float:
     of the total)."""
     if not _bias_on(cfg):
         return total_m
-    w = _opt(cfg, "gps_wander_m")
+    w = cfg.gps_wander_m
     return math.sqrt(max(total_m**2 - w**2, (0.3 * total_m) ** 2))
 
 
@@ -424,14 +414,14 @@ _H_I2 = np.eye(2)
 
 
 def _gm_phi(cfg: FusionConfig, dt: float) -> float:
-    return math.exp(-max(dt, 0.0) / _opt(cfg, "gps_wander_tau_s"))
+    return math.exp(-max(dt, 0.0) / cfg.gps_wander_tau_s)
 
 
 def _gm_factor(cfg: FusionConfig, k0: int, k1: int, dt: float) -> gtsam.CustomFactor:
     """First-order Gauss-Markov transition of the GPS wander: G1 = phi G0 + w, phi = exp(-dt / tau),
     var(w) = wander^2 (1 - phi^2) per axis (the exact discretisation: stationary with std gps_wander_m)."""
     phi = _gm_phi(cfg, dt)
-    sigma = _opt(cfg, "gps_wander_m") * math.sqrt(max(1.0 - phi * phi, 1e-9))
+    sigma = cfg.gps_wander_m * math.sqrt(max(1.0 - phi * phi, 1e-9))
     h0 = -phi * np.eye(2)
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians: list[F64] | None) -> F64:
@@ -445,7 +435,7 @@ def _gm_factor(cfg: FusionConfig, k0: int, k1: int, dt: float) -> gtsam.CustomFa
 
 
 def _bias_prior(cfg: FusionConfig, k: int, mean: F64 | None = None, sigma: float | None = None) -> gtsam.NonlinearFactor:
-    s = _opt(cfg, "gps_wander_m") if sigma is None else sigma
+    s = cfg.gps_wander_m if sigma is None else sigma
     m = np.zeros(2) if mean is None else mean
     return gtsam.PriorFactorPoint2(G(k), m, gtsam.noiseModel.Isotropic.Sigma(2, s))
 
@@ -453,9 +443,117 @@ def _bias_prior(cfg: FusionConfig, k: int, mean: F64 | None = None, sigma: float
 def _gps_factor(cfg: FusionConfig, key: int, st: Any) -> gtsam.NonlinearFactor:
     """The GPS factor of a state: position (white GPS) or position + wander (`_bias_on`)."""
     if _bias_on(cfg):
-        return gtsam.CustomFactor(_gps_noise(cfg, _white_sigma(cfg, st.gps_sigma)), [key, G(st.k)],
+        return gtsam.CustomFactor(_gps_noise(cfg, _white_sigma(cfg, st.gps_sigma)), [key, G(st.gnode)],
                                   _gps_bias_error(st.gps))
     return gtsam.PoseTranslationPrior2D(key, st.gps, _gps_noise(cfg, st.gps_sigma))
+
+
+def _unwrapped_yaw(est: F64, pred: gtsam.Pose2) -> float:
+    """The predicted yaw continued from the previous estimate's (a merged state holds yaw unwrapped)."""
+    return float(est[2] + _wrapf(pred.theta() - float(est[2])))
+
+
+def _add_to_tangent(theta: float) -> F64:
+    """d(tangent)/d(additive) for a Pose2 held as a vector (x, y, theta): blockdiag(R(theta)^T, 1)."""
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+# merged online state: x, y, theta, g_east, g_north, yaw drift per metre (rad/m), yaw drift per second (rad/s)
+
+
+def _merged_between_factor(cfg: FusionConfig, ka: int, kb: int, inc: gtsam.Pose2, inc_cov: F64,
+                           dt: float, dist_m: float) -> gtsam.CustomFactor:
+    """Online odometry on merged states (a Vector7 per fix: x, y, theta, the GPS wander g_east, g_north and the
+    odometry's yaw drift c_d per metre driven and c_t per second; everything rides on the pose, so the online
+    graph stays one chain). The increment's yaw is corrected by the drift, inc_c = inc * (0, 0, -c_d D - c_t dt)
+    (D the signed distance of the interval): an uncalibrated difference of the wheel radii turns eq. 16's yaw
+    in proportion to the distance, a difference of the gyro biases in proportion to time. Error =
+    (Log(inc_c^-1 (P_a^-1 P_b)), g_b - phi g_a, c_b - c_a), covariance blockdiag(inc_cov, var(w) I
+    (`_gm_factor`), random walks of the drifts)."""
+    phi = _gm_phi(cfg, dt)
+    var_w = cfg.gps_wander_m**2 * max(1.0 - phi * phi, 1e-9)
+    cov = np.zeros((7, 7))
+    cov[:3, :3] = inc_cov
+    cov[3, 3] = cov[4, 4] = var_w
+    # (floors: standing still, the drifts are not observable, and a near-exact constraint ill-conditions iSAM2)
+    cov[5, 5] = cfg.yaw_drift_rw_rad_m_rtm**2 * (abs(dist_m) + 1.0) + 1e-10
+    cov[6, 6] = cfg.gyro_drift_rw_rad_s_rts**2 * (max(dt, 0.0) + 0.1) + 1e-10
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians: list[F64] | None) -> F64:
+        keys = this.keys()
+        va, vb = values.atVector(keys[0]), values.atVector(keys[1])
+        pa = gtsam.Pose2(float(va[0]), float(va[1]), float(va[2]))
+        pb = gtsam.Pose2(float(vb[0]), float(vb[1]), float(vb[2]))
+        inc_c = gtsam.Pose2(inc.x(), inc.y(), inc.theta() - float(va[5]) * dist_m - float(va[6]) * dt)
+        rest = np.array([vb[3] - phi * va[3], vb[4] - phi * va[4], vb[5] - va[5], vb[6] - va[6]])
+        if jacobians is None:
+            return np.concatenate((gtsam.Pose2.Logmap(inc_c.between(pa.between(pb))), rest))
+        h1 = np.zeros((3, 3), order="F")
+        h2 = np.zeros((3, 3), order="F")
+        hm = np.zeros((3, 3), order="F")
+        hh = np.zeros((3, 3), order="F")
+        hl = np.zeros((3, 3), order="F")
+        h = pa.between(pb, h1, h2)
+        e_pose = inc_c.between(h, hm, hh)
+        e3 = np.asarray(gtsam.Pose2.Logmap(e_pose, hl))
+        lh = hl @ hh
+        lm = (hl @ hm)[:, 2]  # d error / d (yaw of inc_c)
+        ja = np.zeros((7, 7))
+        jb = np.zeros((7, 7))
+        ja[:3, :3] = lh @ h1 @ _add_to_tangent(float(va[2]))
+        jb[:3, :3] = lh @ h2 @ _add_to_tangent(float(vb[2]))
+        ja[:3, 5] = -dist_m * lm
+        ja[:3, 6] = -dt * lm
+        ja[3, 3] = ja[4, 4] = -phi
+        ja[5, 5] = ja[6, 6] = -1.0
+        jb[3, 3] = jb[4, 4] = jb[5, 5] = jb[6, 6] = 1.0
+        jacobians[0] = ja
+        jacobians[1] = jb
+        return np.concatenate((e3, rest))
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(cov), [ka, kb], error)
+
+
+def _drift_corrected(inc: gtsam.Pose2, drift: F64, dt: float, dist_m: float) -> gtsam.Pose2:
+    """The increment with its yaw corrected by the drift estimate (rad/m, rad/s)."""
+    return gtsam.Pose2(inc.x(), inc.y(), inc.theta() - float(drift[0]) * dist_m - float(drift[1]) * dt)
+
+
+def _interval_distance(a: _State, b: _State) -> float:
+    """Signed distance driven between two states (mean of the wheel distances, eq. 16)."""
+    return 0.5 * float((b.dr[3] - a.dr[3]) + (b.dr[4] - a.dr[4]))
+
+
+_H_MERGED_GPS = np.array([[1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 0.0]])
+_H_MERGED_THETA = np.array([[0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]])
+
+
+def _merged_gps_factor(cfg: FusionConfig, key: int, st: Any) -> gtsam.CustomFactor:
+    """GPS on a merged state: error = (x, y) + g - z (the white part of the fix error, robust)."""
+    z = st.gps
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians: list[F64] | None) -> F64:
+        v = values.atVector(this.keys()[0])
+        if jacobians is not None:
+            jacobians[0] = _H_MERGED_GPS
+        return np.array([v[0] + v[3] - z[0], v[1] + v[4] - z[1]])
+
+    return gtsam.CustomFactor(_gps_noise(cfg, _white_sigma(cfg, st.gps_sigma)), [key], error)
+
+
+def _merged_heading_error(z: float) -> Callable[[gtsam.CustomFactor, gtsam.Values, list[F64] | None], F64]:
+    """`_heading_error` on a merged state."""
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians: list[F64] | None) -> F64:
+        keys = this.keys()
+        d = float(values.atVector(keys[0])[2]) + values.atRot2(keys[1]).theta() - z
+        if jacobians is not None:
+            jacobians[0] = _H_MERGED_THETA
+            jacobians[1] = _H_ONE
+        return np.array([_wrapf(d)])
+
+    return error
 
 
 def _heading_error(z: float) -> Callable[[gtsam.CustomFactor, gtsam.Values, list[F64] | None], F64]:
@@ -482,7 +580,7 @@ def _heading_noise(cfg: FusionConfig) -> gtsam.noiseModel.Base:
 
 
 def _offset_rw_noise(cfg: FusionConfig, dt: float) -> gtsam.noiseModel.Base:
-    sigma = math.radians(_opt(cfg, "heading_offset_rw_deg_rthz")) * math.sqrt(max(dt, 1e-3))
+    sigma = math.radians(cfg.heading_offset_rw_deg_rthz) * math.sqrt(max(dt, 1e-3))
     return gtsam.noiseModel.Isotropic.Sigma(1, sigma)
 
 
@@ -556,6 +654,8 @@ class _State:
     est: F64 | None = None  # published (or initial) estimate x, y, yaw in the local frame
     smoothed: F64 | None = None  # fixed-lag smoothed estimate (when it left the window; keep_history only)
     seg: tuple[F64, ...] | None = None  # (t, x, y, yaw, s_left, s_right) of the interval, for calibration
+    gnode: int = 0  # the key index of this state's GPS wander variable G(j) in the batch graphs (`_bias_on`)
+    gnode_t: float = 0.0  # and its time
 
 
 def _increment(st: _State) -> tuple[gtsam.Pose2, F64]:
@@ -618,13 +718,17 @@ class OnlineFusion:
     """
 
     def __init__(self, cfg: FusionConfig, track_width_m: float, *, backend: str = "fixed_lag",
-                 keep_history: bool = False) -> None:
+                 keep_history: bool = False, odom_noise_frac: float | None = None) -> None:
         if backend not in ("fixed_lag", "isam2"):
             raise ValueError(f"backend must be 'fixed_lag' or 'isam2', got {backend!r}")
         self.cfg = cfg
         self.track_width_m = float(track_width_m)
         self.backend = backend
         self.keep_history = keep_history
+        self._odom_frac = odom_noise_frac if odom_noise_frac is not None else cfg.online_odom_noise_frac
+        # with the GPS wander state, each online state is a Vector5 (x, y, theta, g_east, g_north): one chain
+        self._merged = _bias_on(cfg)
+        self._drift = np.zeros(2)  # latest yaw drift estimate (rad/m, rad/s) of the merged state
         self.history: list[_State] = []
         self._smooth_ptr = 0
         self._smoother_t0 = -math.inf
@@ -749,7 +853,7 @@ class OnlineFusion:
         st.status = status
 
     def _new_state(self, t: float, gps: F64, sigma: float) -> _State:
-        mx = _opt(self.cfg, "max_extrapolation_s")
+        mx = self.cfg.max_extrapolation_s
         dr, lag = self._odom.pose_at(t, mx)
         if lag > 0:
             self.counts["odom_extrapolated"] += 1
@@ -760,13 +864,13 @@ class OnlineFusion:
             ts, xs, ys, yaws, sls, srs = self._odom.segment(prev.t, t, mx)
             # the segment starts at the previous state's DR pose (telescoping even when extrapolated then)
             xs[0], ys[0], yaws[0], sls[0], srs[0] = prev.dr
-            inc, inc_cov = _preintegrate(ts, xs, ys, yaws, self.cfg)
+            inc, inc_cov = _preintegrate(ts, xs, ys, yaws, self.cfg, self._odom_frac)
             if lag > mx:  # odometry stale: inflate (the vehicle may have moved at up to ~30 m/s)
                 gap = lag - mx
                 inc_cov = inc_cov + np.diag([(30.0 * gap) ** 2, (30.0 * gap) ** 2, (1.0 * gap) ** 2])
             if self.keep_history:
                 seg = (ts, xs, ys, yaws, sls, srs)
-        state = _State(self._k, t, dr, inc, inc_cov, gps, sigma, "pending", seg=seg)
+        state = _State(self._k, t, dr, inc, inc_cov, gps, sigma, "pending", seg=seg, gnode=self._k, gnode_t=t)
         self._k += 1
         self._heading_node(state)
         self._states.append(state)
@@ -781,7 +885,7 @@ class OnlineFusion:
         if not self._heading_t:
             return
         last = self._last_node
-        if last is not None and state.t - last.t < _opt(self.cfg, "heading_dt_s"):
+        if last is not None and state.t - last.t < self.cfg.heading_dt_s:
             return
         ht = np.asarray(self._heading_t)
         hy = np.asarray(self._heading_yaw)
@@ -807,7 +911,7 @@ class OnlineFusion:
         if last is None:
             return
         self._odom.trim(last.t)
-        horizon = last.t - _opt(self.cfg, "init_buffer_s")
+        horizon = last.t - self.cfg.init_buffer_s
         while self._states and self._states[0].t < horizon:
             self._states.popleft()
 
@@ -857,7 +961,7 @@ class OnlineFusion:
             return
         g = np.array([s.gps for s in states])
         theta, tr, _, w, sigma_rot = _align_2d(p, g)
-        if sigma_rot > _opt(self.cfg, "init_yaw_sigma_rad"):
+        if sigma_rot > self.cfg.init_yaw_sigma_rad:
             return
         for s, wi in zip(states, w, strict=True):
             s.status = "used" if wi > 0 else "init_outlier"
@@ -872,7 +976,12 @@ class OnlineFusion:
         # compass offset. With the default 0.1 on every component, positions moving by 0.1 m re-eliminate the
         # whole window every relinearisation step (p99 x3).
         thresholds = gtsam.ISAM2ThresholdMap()
-        thresholds.insert(("x", np.array([1.0, 1.0, 0.05])))
+        # Merged states (x, y, theta, wander): relinearise on theta only. Positions and the wander enter every
+        # factor linearly given theta; with the wander state, old positions move by metres as the wander estimate
+        # is revised, and a 1 m threshold then re-linearises (Python factors) and re-eliminates the whole window
+        # (p99 20 ms instead of 2 ms).
+        thresholds.insert(("x", np.array([100.0, 100.0, 0.05, 100.0, 100.0, 1.0, 1.0] if self._merged
+                                         else [1.0, 1.0, 0.05])))
         thresholds.insert(("b", np.array([0.05])))
         thresholds.insert(("g", np.array([10.0, 10.0])))  # the GPS wander enters linearly
         params.setRelinearizeThreshold(thresholds)
@@ -900,29 +1009,50 @@ class OnlineFusion:
         first = states[0]
         offsets = []
         bias = _bias_on(cfg)
+        prev_g: _State | None = None
         prev_t = first.t
+        prev_st = first
         for st in states:
             x, y, yaw = st.dr[0], st.dr[1], st.dr[2]
             est = np.array([c * x - s * y + tr[0], s * x + c * y + tr[1], yaw + theta])
             st.est = est
             st.prov = False
-            values.insert(X(st.k), gtsam.Pose2(*est))
+            merged = self._merged
+            if merged:
+                values.insert(X(st.k), np.concatenate((est, np.zeros(4))))
+            else:
+                values.insert(X(st.k), gtsam.Pose2(*est))
             stamps[X(st.k)] = st.t
-            if bias:  # the wander chain (eq. of `_gm_factor`), stationary prior on the first
-                values.insert(G(st.k), np.zeros(2))
-                stamps[G(st.k)] = st.t
-                graph.add(_bias_prior(cfg, st.k) if st is first else _gm_factor(cfg, st.k - 1, st.k,
-                                                                                  st.t - prev_t))
-            prev_t = st.t
+            if bias and not merged and (prev_g is None or st.gnode != prev_g.gnode):
+                # the wander chain (eq. of `_gm_factor`), a stationary prior on its first block
+                values.insert(G(st.gnode), np.zeros(2))
+                stamps[G(st.gnode)] = st.t
+                graph.add(_bias_prior(cfg, st.gnode) if prev_g is None else _gm_factor(
+                    cfg, prev_g.gnode, st.gnode, st.gnode_t - prev_g.gnode_t))
+                prev_g = st
             if st is first:
                 sig = np.array([2.0 * cfg.gps_sigma_m, 2.0 * cfg.gps_sigma_m, max(3.0 * sigma_rot, 0.05)])
-                graph.add(gtsam.PriorFactorPose2(X(st.k), gtsam.Pose2(*est), gtsam.noiseModel.Diagonal.Sigmas(sig)))
+                if merged:
+                    graph.add(gtsam.PriorFactorVector(X(st.k), np.concatenate((est, np.zeros(4))),
+                                                      gtsam.noiseModel.Diagonal.Sigmas(np.concatenate(
+                                                          (sig, [cfg.gps_wander_m, cfg.gps_wander_m,
+                                                                 cfg.yaw_drift_prior_rad_m,
+                                                                 cfg.gyro_drift_prior_rad_s])))))
+                else:
+                    graph.add(gtsam.PriorFactorPose2(X(st.k), gtsam.Pose2(*est),
+                                                     gtsam.noiseModel.Diagonal.Sigmas(sig)))
             else:
                 inc, inc_cov = _increment(st)
-                graph.add(gtsam.BetweenFactorPose2(X(st.k - 1), X(st.k), inc,
-                                                   gtsam.noiseModel.Gaussian.Covariance(inc_cov)))
+                if merged:
+                    graph.add(_merged_between_factor(cfg, X(st.k - 1), X(st.k), inc, inc_cov, st.t - prev_t,
+                                                     _interval_distance(prev_st, st)))
+                else:
+                    graph.add(gtsam.BetweenFactorPose2(X(st.k - 1), X(st.k), inc,
+                                                       gtsam.noiseModel.Gaussian.Covariance(inc_cov)))
+            prev_t = st.t
+            prev_st = st
             if st.status == "used":
-                graph.add(_gps_factor(cfg, X(st.k), st))
+                graph.add(_merged_gps_factor(cfg, X(st.k), st) if merged else _gps_factor(cfg, X(st.k), st))
                 self._set_status(st, "used")
                 self._last_accept_t = st.t
             elif st.status == "init_outlier":
@@ -943,8 +1073,7 @@ class OnlineFusion:
             self._smoother.setSmootherLag(1e12)
             self._update(graph, values, stamps)
             for st in states:
-                p = self._smoother.calculateEstimatePose2(X(st.k))
-                st.smoothed = np.array([p.x(), p.y(), p.theta()])
+                st.smoothed = self._estimate(st.k)
             self._smoother.setSmootherLag(cfg.lag_s)
         else:
             self._update(graph, values, stamps)
@@ -975,36 +1104,50 @@ class OnlineFusion:
             sm = self._smoother
             b_prev = sm.calculateEstimateRot2(B(_node(prev_node))).theta()
             var_prev = float(np.asarray(sm.marginalCovariance(B(_node(prev_node))))[0, 0])
-            rw = math.radians(_opt(cfg, "heading_offset_rw_deg_rthz"))
+            rw = math.radians(cfg.heading_offset_rw_deg_rthz)
             sigma = math.sqrt(var_prev + rw * rw * max(st.t - prev_node.t, 1e-3))
             graph.add(gtsam.PriorFactorRot2(B(j), gtsam.Rot2(b_prev), gtsam.noiseModel.Isotropic.Sigma(1, sigma)))
-        graph.add(gtsam.CustomFactor(_heading_noise(cfg), [X(st.k), B(j)], _heading_error(z)))
+        graph.add(gtsam.CustomFactor(_heading_noise(cfg), [X(st.k), B(j)],
+                                     _merged_heading_error(z) if self._merged else _heading_error(z)))
         self._smoother_node = st
+
+    def _estimate(self, k: int) -> F64:
+        """The smoother's estimate x, y, theta of state k."""
+        if self._merged:
+            return np.asarray(self._smoother.calculateEstimateVector(X(k)), dtype=np.float64)[:3].copy()
+        p = self._smoother.calculateEstimatePose2(X(k))
+        return np.array([p.x(), p.y(), p.theta()])
 
     def _after_update(self, st: _State) -> None:
         sm = self._smoother
-        pose = sm.calculateEstimatePose2(X(st.k))
-        self._est = np.array([pose.x(), pose.y(), pose.theta()])
-        self._cov = np.asarray(sm.marginalCovariance(X(st.k)))
+        if self._merged:
+            v = np.asarray(sm.calculateEstimateVector(X(st.k)), dtype=np.float64)
+            self._est = v[:3].copy()
+            self._bias = v[3:5].copy()
+            self._drift = v[5:7].copy()
+            t = _add_to_tangent(float(v[2]))  # the pose covariance in the body frame, as Pose2 marginals
+            c5 = np.asarray(sm.marginalCovariance(X(st.k)))
+            self._cov = t @ c5[:3, :3] @ t.T
+        else:
+            self._est = self._estimate(st.k)
+            self._cov = np.asarray(sm.marginalCovariance(X(st.k)))
         self._est_state = st
         st.est = self._est.copy()
-        if _bias_on(self.cfg):
-            self._bias = np.asarray(sm.calculateEstimatePoint2(G(st.k)), dtype=np.float64)
+        if _bias_on(self.cfg) and not self._merged:
+            self._bias = np.asarray(sm.calculateEstimatePoint2(G(st.gnode)), dtype=np.float64)
         node = self._smoother_node
         if node is not None and node is st:
             self._offset = sm.calculateEstimateRot2(B(_node(st))).theta()
 
     def _read_smoothed(self, t_until: float) -> None:
         """Record the fixed-lag smoothed estimate of the states about to leave the window (keep_history only)."""
-        sm = self._smoother
         hist = self.history
         assert self._est_state is not None
         t_min = self._est_state.t - self.cfg.lag_s if self.backend == "fixed_lag" else -math.inf
         while self._smooth_ptr < len(hist) and hist[self._smooth_ptr].t < t_until:
             st = hist[self._smooth_ptr]
             if st.t >= t_min and (self.init_t is None or st.t >= self._smoother_t0):
-                p = sm.calculateEstimatePose2(X(st.k))
-                st.smoothed = np.array([p.x(), p.y(), p.theta()])
+                st.smoothed = self._estimate(st.k)
             self._smooth_ptr += 1
 
     def finish(self) -> None:
@@ -1017,7 +1160,9 @@ class OnlineFusion:
         prev = self._est_state
         assert prev is not None and self._est is not None and self._cov is not None
         inc, inc_cov = _increment(st)
-        pred = _pose(self._est).compose(inc)
+        dist = _interval_distance(prev, st)
+        pred = _pose(self._est).compose(_drift_corrected(inc, self._drift, st.t - prev.t, dist) if self._merged
+                                        else inc)
         pred_cov = _propagate_cov(self._cov, inc, inc_cov)
         bias = _bias_on(cfg)
         b_pred = _gm_phi(cfg, st.t - prev.t) * self._bias if bias else np.zeros(2)
@@ -1027,21 +1172,27 @@ class OnlineFusion:
         accept = d2 <= cfg.gate_sigma**2
         if not accept:
             self._gated_run += 1
-            if self._last_accept_t is not None and st.t - self._last_accept_t > _opt(cfg, "gate_reset_s") \
+            if self._last_accept_t is not None and st.t - self._last_accept_t > cfg.gate_reset_s \
                     and self._gated_run >= 10:
                 self._reinit(st)
                 return
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         stamps = {X(st.k): st.t}
-        graph.add(gtsam.BetweenFactorPose2(X(prev.k), X(st.k), inc, gtsam.noiseModel.Gaussian.Covariance(inc_cov)))
-        values.insert(X(st.k), pred)
-        if bias:
-            values.insert(G(st.k), b_pred)
-            stamps[G(st.k)] = st.t
-            graph.add(_gm_factor(cfg, prev.k, st.k, st.t - prev.t))
+        if self._merged:
+            graph.add(_merged_between_factor(cfg, X(prev.k), X(st.k), inc, inc_cov, st.t - prev.t, dist))
+            values.insert(X(st.k), np.array([pred.x(), pred.y(), _unwrapped_yaw(self._est, pred), *b_pred,
+                                             *self._drift]))
+        else:
+            graph.add(gtsam.BetweenFactorPose2(X(prev.k), X(st.k), inc,
+                                               gtsam.noiseModel.Gaussian.Covariance(inc_cov)))
+            values.insert(X(st.k), pred)
+            if bias:
+                values.insert(G(st.gnode), b_pred)
+                stamps[G(st.gnode)] = st.t
+                graph.add(_gm_factor(cfg, prev.gnode, st.gnode, st.gnode_t - prev.gnode_t))
         if accept:
-            graph.add(_gps_factor(cfg, X(st.k), st))
+            graph.add(_merged_gps_factor(cfg, X(st.k), st) if self._merged else _gps_factor(cfg, X(st.k), st))
             self._set_status(st, "used")
             self._last_accept_t = st.t
             self._gated_run = 0
@@ -1101,13 +1252,13 @@ class OnlineFusion:
             return FusedPose(t, float(pos[0] + self._origin[0]), float(pos[1] + self._origin[1]), _wrapf(yaw), sig,
                              sig, math.pi)
         st = self._est_state
-        mx = _opt(self.cfg, "max_extrapolation_s")
+        mx = self.cfg.max_extrapolation_s
         if abs(t - st.t) < 1e-9:
             return self._publish(st)
         ts, xs, ys, yaws, _, _ = self._odom.segment(min(st.t, t), max(st.t, t), mx)
         end = 0 if t > st.t else -1  # the state's own DR pose (it may have been extrapolated)
         xs[end], ys[end], yaws[end] = st.dr[0], st.dr[1], st.dr[2]
-        inc, inc_cov = _preintegrate(ts, xs, ys, yaws, self.cfg)
+        inc, inc_cov = _preintegrate(ts, xs, ys, yaws, self.cfg, self._odom_frac)
         if t < st.t:
             inc = inc.inverse()
         assert self._est is not None and self._cov is not None
@@ -1137,28 +1288,12 @@ class OnlineFusion:
 # ================================================================================================ offline (whole drive)
 
 
-@dataclass
-class _OdomArrays:
-    """OdometryBatch-like columns (duck-typed input converted to float arrays)."""
-
-    t: F64
-    x_m: F64
-    y_m: F64
-    yaw_enu: F64
-    v_m_s: F64
-    yaw_rate_rad_s: F64
-    s_left_m: F64
-    s_right_m: F64
-
-    @classmethod
-    def of(cls, odom: Any) -> _OdomArrays:
-        return cls(*(np.asarray(getattr(odom, f), dtype=np.float64) for f in _ODOM_FIELDS))
-
-    def slice(self, i0: int, i1: int) -> _OdomArrays:
-        return _OdomArrays(*(getattr(self, f)[i0:i1] for f in _ODOM_FIELDS))
+_ODOM_FIELDS = tuple(f.name for f in fields(OdometryBatch))
 
 
-_ODOM_FIELDS = ("t", "x_m", "y_m", "yaw_enu", "v_m_s", "yaw_rate_rad_s", "s_left_m", "s_right_m")
+def _as_batch(odom: Any) -> OdometryBatch:
+    """An `OdometryBatch` of float arrays from any object with its attributes (duck-typed input)."""
+    return OdometryBatch(*(np.asarray(getattr(odom, f), dtype=np.float64) for f in _ODOM_FIELDS))
 
 
 def _as_opt_array(a: Any, n: int) -> F64:
@@ -1169,7 +1304,7 @@ def _as_opt_array(a: Any, n: int) -> F64:
     return out if len(out) == n else np.full(n, np.nan)
 
 
-def _run_online(odom: _OdomArrays, gps_t: F64, gps_e: F64, gps_n: F64, gps_hdop: F64, gps_fix: F64 | None,
+def _run_online(odom: OdometryBatch, gps_t: F64, gps_e: F64, gps_n: F64, gps_hdop: F64, gps_fix: F64 | None,
                 heading_t: F64, heading_yaw: F64, cfg: FusionConfig, track_width_m: float, *,
                 keep_history: bool = False, backend: str = "fixed_lag") -> tuple[OnlineFusion, list[FusedPose]]:
     """Replay a whole drive through `OnlineFusion` in time order: odometry up to (and including) the first
@@ -1204,8 +1339,8 @@ def _run_online(odom: _OdomArrays, gps_t: F64, gps_e: F64, gps_n: F64, gps_hdop:
 
 
 def _prepare(odom: Any, gps_t: Any, gps_east_m: Any, gps_north_m: Any, gps_hdop: Any, heading_t: Any,
-             heading_yaw_enu: Any, gps_fix: Any) -> tuple[_OdomArrays, F64, F64, F64, F64, F64 | None, F64, F64]:
-    od = _OdomArrays.of(odom)
+             heading_yaw_enu: Any, gps_fix: Any) -> tuple[OdometryBatch, F64, F64, F64, F64, F64 | None, F64, F64]:
+    od = _as_batch(odom)
     gt = np.asarray(gps_t, dtype=np.float64)
     ge = np.asarray(gps_east_m, dtype=np.float64)
     gn = np.asarray(gps_north_m, dtype=np.float64)
@@ -1277,8 +1412,11 @@ def _bias_graph(states: Sequence[_State], cfg: FusionConfig, values: gtsam.Value
         return graph
     prev: _State | None = None
     for st in states:
-        values.insert(G(st.k), np.zeros(2))
-        graph.add(_bias_prior(cfg, st.k) if prev is None else _gm_factor(cfg, prev.k, st.k, st.t - prev.t))
+        if prev is not None and st.gnode == prev.gnode:
+            continue
+        values.insert(G(st.gnode), np.zeros(2))
+        graph.add(_bias_prior(cfg, st.gnode) if prev is None else _gm_factor(cfg, prev.gnode, st.gnode,
+                                                                             st.gnode_t - prev.gnode_t))
         prev = st
     return graph
 
@@ -1291,7 +1429,7 @@ def _regate(states: Sequence[_State], result: gtsam.Values, cfg: FusionConfig,
         if st.status not in _CANDIDATE:
             continue
         p = result.atPose2(key_of(st))
-        b = result.atPoint2(G(st.k)) if _bias_on(cfg) else np.zeros(2)
+        b = result.atPoint2(G(st.gnode)) if _bias_on(cfg) else np.zeros(2)
         r = math.hypot(st.gps[0] - p.x() - b[0], st.gps[1] - p.y() - b[1])
         if r <= cfg.gate_sigma * st.gps_sigma:
             keep.add(st.k)
@@ -1514,10 +1652,10 @@ def _eq16_end(dsl: F64, dsr: F64, k_left: float, k_right: float, b: float) -> tu
     return float(np.sum(ds * np.cos(mid))), float(np.sum(ds * np.sin(mid))), float(th[-1])
 
 
-def reintegrate(odom: Any, calibration: dict[str, Any]) -> _OdomArrays:
+def reintegrate(odom: Any, calibration: dict[str, Any]) -> OdometryBatch:
     """Dead reckoning (eq. 16) re-integrated from the cumulative wheel distances with the calibration's radius
     scales and track width, starting at the first pose of ``odom``."""
-    od = _OdomArrays.of(odom)
+    od = _as_batch(odom)
     kl, kr, b = calibration["radius_scale_left"], calibration["radius_scale_right"], calibration["track_width_m"]
     dsl = np.diff(od.s_left_m) * kl
     dsr = np.diff(od.s_right_m) * kr
@@ -1536,7 +1674,7 @@ def reintegrate(odom: Any, calibration: dict[str, Any]) -> _OdomArrays:
     x, y, yaw = (np.concatenate(([v0], a)) for v0, a in ((x0, x), (y0, y), (yaw0, yaw)))
     dt = np.diff(od.t)
     w = np.concatenate(([0.0], np.diff(yaw) / np.where(dt > 0, dt, np.inf)))
-    return _OdomArrays(od.t.copy(), x, y, yaw, od.v_m_s * 0.5 * (kl + kr), w, od.s_left_m * kl, od.s_right_m * kr)
+    return OdometryBatch(od.t.copy(), x, y, yaw, od.v_m_s * 0.5 * (kl + kr), w, od.s_left_m * kl, od.s_right_m * kr)
 
 
 def _calib_between_error(meas: gtsam.Pose2, jac: F64, c0: F64) -> Callable[..., F64]:
@@ -1588,7 +1726,7 @@ def calibrate(odom: Any, gps_t: Any, gps_east_m: Any, gps_north_m: Any, gps_hdop
     return _calibrate(*args, cfg, track_width_m)
 
 
-def _coarse_calibration(od: _OdomArrays, gt: F64, ge: F64, gn: F64, gf: F64 | None, b_nom: float,
+def _coarse_calibration(od: OdometryBatch, gt: F64, ge: F64, gn: F64, gf: F64 | None, b_nom: float,
                         baseline_s: float = 5.0) -> dict[str, Any]:
     """A first, linear estimate of the calibration from GPS course and displacement (no initial values needed).
 
@@ -1657,7 +1795,7 @@ def _coarse_calibration(od: _OdomArrays, gt: F64, ge: F64, gn: F64, gf: F64 | No
     return out
 
 
-def _calibrate(od: _OdomArrays, gt: F64, ge: F64, gn: F64, gh: F64, gf: F64 | None, ht: F64, hy: F64,
+def _calibrate(od: OdometryBatch, gt: F64, ge: F64, gn: F64, gh: F64, gf: F64 | None, ht: F64, hy: F64,
                cfg: FusionConfig, track_width_m: float) -> dict[str, Any]:
     """Coarse linear estimate, re-integration with it, then the graph refinement on the re-integrated odometry."""
     t_start = time.perf_counter()
@@ -1671,7 +1809,7 @@ def _calibrate(od: _OdomArrays, gt: F64, ge: F64, gn: F64, gh: F64, gf: F64 | No
     # the graph's sigma assumes white GPS errors; the slow wander of the fixes (gps_wander_m) bounds what a drive
     # of this length can tell about the scale, whatever the estimator
     distance = float(np.sum(np.abs(np.diff(0.5 * (od.s_left_m + od.s_right_m)))))
-    wander = _opt(cfg, "gps_wander_m") * math.sqrt(2.0) / max(distance, 1.0)
+    wander = cfg.gps_wander_m * math.sqrt(2.0) / max(distance, 1.0)
     out["sigma_radius_scale_left"] = math.hypot(kl0 * fine["sigma_radius_scale_left"], wander)
     out["sigma_radius_scale_right"] = math.hypot(kr0 * fine["sigma_radius_scale_right"], wander)
     b_nom = float(track_width_m)
@@ -1684,7 +1822,7 @@ def _calibrate(od: _OdomArrays, gt: F64, ge: F64, gn: F64, gh: F64, gf: F64 | No
     return out
 
 
-def _calibrate_graph(od: _OdomArrays, gt: F64, ge: F64, gn: F64, gh: F64, gf: F64 | None, ht: F64, hy: F64,
+def _calibrate_graph(od: OdometryBatch, gt: F64, ge: F64, gn: F64, gh: F64, gf: F64 | None, ht: F64, hy: F64,
                      cfg: FusionConfig, track_width_m: float) -> dict[str, Any]:
     t_start = time.perf_counter()
     b_nom = float(track_width_m)
@@ -1699,8 +1837,8 @@ def _calibrate_graph(od: _OdomArrays, gt: F64, ge: F64, gn: F64, gh: F64, gf: F6
     nominal = np.array([1.0, 1.0, b_nom])
     estimate = nominal.copy()
     # the systematic odometry errors are variables here: the factors carry the random part only
-    calib_frac = _opt(cfg, "calib_odom_noise_frac")
-    calib_yaw = _opt(cfg, "calib_odom_noise_yaw_rad_rtm")
+    calib_frac = cfg.calib_odom_noise_frac
+    calib_yaw = cfg.calib_odom_noise_yaw_rad_rtm
     h_step = np.array([1e-4, 1e-4, 1e-4 * b_nom])
     accepted: set[int] = set()
     result = None
