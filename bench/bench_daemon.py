@@ -271,7 +271,7 @@ def main() -> int:
         f"{'on' if args.record else 'off'}, express {'on' if args.express else 'off'}; load average "
         f"{load[0]:.2f} on {os.cpu_count()} cores (other work on the machine shows in the tails)"
     )
-    print("latency: frame = write of the frame that completed the chunk -> subscriber (the issue's measure);")
+    print("latency: frame = write of the wheel's frame that completed the output -> subscriber (the issue's measure);")
     print("         age = end of the output's averaging interval -> subscriber (includes 4-sample packet filling)")
     print(
         f"{'set-up':<22} {'msgs':>6} {'frame p50':>9} {'p99':>7} {'max':>7} {'age p50':>8} {'p99':>7}"
@@ -293,6 +293,10 @@ def main() -> int:
         f"targets ({name}): p99 < 2 ms: {'met' if p99 < 2.0 else 'NOT met'} ({p99:.3f} ms); "
         f"CPU < 10 % of one core: {'met' if cpu < 10.0 else 'NOT met'} ({cpu:.1f} %)"
     )
+    floor = results.get("bare relay (floor)")
+    if floor is not None and floor["cpu"] > 0:
+        # the machine's speed varies (a shared VM): the ratio to the floor measured in the same run is steadier
+        print(f"CPU relative to the bare relay floor of this run: {cpu / floor['cpu']:.2f} x ({floor['cpu']:.1f} %)")
     return 0
 
 
