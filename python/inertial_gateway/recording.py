@@ -43,7 +43,6 @@ import threading
 import time
 from collections import defaultdict
 from collections.abc import Callable, Iterator
-from fractions import Fraction
 from pathlib import Path
 from typing import IO, Any, NamedTuple, Self
 
@@ -59,8 +58,13 @@ _NS = 1_000_000_000
 
 
 def t_to_ns(t_host: float) -> int:
-    """POSIX seconds -> integer ns, the exact nearest ns (so that `ns_to_t` gives back the same float)."""
-    return round(Fraction(t_host) * _NS)
+    """POSIX seconds -> integer ns, the exact nearest ns, ties to even (so that `ns_to_t` gives back the same
+    float). Integer arithmetic on the float's exact ratio: the same result as ``round(Fraction(t) * 1e9)``."""
+    num, den = float(t_host).as_integer_ratio()
+    q, r = divmod(num * _NS, den)
+    if 2 * r > den or (2 * r == den and q & 1):
+        q += 1
+    return q
 
 
 def ns_to_t(ns: int) -> float:

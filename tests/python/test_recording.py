@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
@@ -86,6 +87,9 @@ def test_host_time_round_trip_is_exact() -> None:
     rng = np.random.default_rng(0)
     for t in rng.uniform(2.0**23, 4e9, 20000):
         assert ns_to_t(t_to_ns(float(t))) == float(t)
+    # the exact nearest ns, ties to even, as exact rational arithmetic gives it (sub-ns values and halves too)
+    for t in [*rng.uniform(-10.0, 10.0, 2000), 0.5e-9, 1.5e-9, 2.5e-9, -0.5e-9, 1e-12, 1797115022.6572]:
+        assert t_to_ns(float(t)) == round(Fraction(float(t)) * 1_000_000_000)
 
 
 def test_round_trip_metadata_and_foxglove_layout(tmp_path: Path) -> None:
