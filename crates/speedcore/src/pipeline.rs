@@ -881,7 +881,16 @@ impl OdometryPipeline {
     #[inline]
     fn advance(&mut self, out: &mut OdometryOutputs) {
         let (Some(l), Some(r)) = (self.bufs[0].back(), self.bufs[1].back()) else {
-            return; // both wheels must have started
+            // both wheels must have started. Until then the started one keeps only its last SILENT_WHEEL_S
+            // (bounded memory with a dead node); the grid starts at the later wheel's first sample anyway
+            for b in &mut self.bufs {
+                if let Some(t_last) = b.back().map(|p| p.t_s) {
+                    while b.len() >= 2 && b[1].t_s <= t_last - SILENT_WHEEL_S {
+                        b.pop_front();
+                    }
+                }
+            }
+            return;
         };
         let last_s = [l.t_s, r.t_s];
         let rate = self.output_rate_hz;
@@ -1263,6 +1272,36 @@ mod tests {
         })
         .unwrap();
         assert!(OdometryPipeline::new(WheelPipeline::new(s).unwrap(), other, 0.5).is_err());
+    }
+
+    #[test]
+    fn a_wheel_that_never_starts_costs_bounded_memory() {
+        let segs = [(3.0, 0.0, 0.02), (60.0, 5.0, 0.02)];
+        let (t, g) = wheel_samples(FS, &segs, 10.0, 7);
+        let mut p = odometry(KF);
+        let mut out = PipelineOutputs::default();
+        let w = vec![0u8; t.len()];
+        p.feed(&t, &w, &g, &mut out).unwrap();
+        assert!(out.odom.t_s.is_empty() && !out.speeds[0].t_s.is_empty());
+        let held = p.bufs[0].len();
+        assert!(
+            held as f64 <= SILENT_WHEEL_S * FS + 2.0,
+            "{held} samples held"
+        );
+        // the other wheel starts: odometry from its first sample on, the first wheel's distances continue
+        let t1 = t.last().unwrap() + 0.0003;
+        let (tr, gr) = wheel_samples(FS, &[(2.0, 0.0, -0.01)], t1, 8);
+        let n = tr.len().min(1000);
+        let (mut tt, mut ww, mut gg) = (Vec::new(), Vec::new(), Vec::new());
+        for k in 0..n {
+            let tl = t1 - 0.0003 + (k + 1) as f64 / FS;
+            tt.extend([tl, tr[k]]);
+            ww.extend([0u8, 1u8]);
+            gg.extend_from_slice(&g[g.len() - 3..]);
+            gg.extend_from_slice(&gr[3 * k..3 * k + 3]);
+        }
+        p.feed(&tt, &ww, &gg, &mut out).unwrap();
+        assert!(!out.odom.t_s.is_empty() && out.odom.t_s[0] >= tr[0]);
     }
 
     #[test]
