@@ -17,7 +17,9 @@ output's averaging interval (the data's age, including the filling of a 4-sample
 Beside it, the daemon with ``[zenoh] publish_batch_s = 0.01`` (outputs published in 10 ms batches: fewer pipeline
 calls, up to 10 ms more latency), and the alternative floor: a bare relay process (pyserial read -> Zenoh put of
 the raw chunk, no decoding or estimation) measured the same way, showing what the pty, pyserial, Python and Zenoh
-cost by themselves.
+cost by themselves. The first row has the two wheel nodes sampling in step (the receiver forwards their packets
+back to back: the most serial reads); "nodes out of step" shifts node 1 by 0.43 of a packet period, as two
+free-running nodes usually are.
 
 CPU: user + system time of the daemon process (all its threads) over the measurement window, in percent of one
 core. Targets: p99 latency under 2 ms, CPU under 10 %.
@@ -152,7 +154,7 @@ def _latencies(
     return np.array(lat), np.array(age)
 
 
-def run_once(args: argparse.Namespace, relay: bool, batch_s: float = 0.0) -> dict[str, Any]:
+def run_once(args: argparse.Namespace, relay: bool, batch_s: float = 0.0, node_phase: float = 0.0) -> dict[str, Any]:
     env = {**os.environ, "RUST_LOG": "error"}
     with tempfile.TemporaryDirectory(prefix="bench-daemon-") as tmp_s:
         tmp = Path(tmp_s)
@@ -176,6 +178,8 @@ def run_once(args: argparse.Namespace, relay: bool, batch_s: float = 0.0) -> dic
                     str(args.warmup + args.duration + 30),
                     "--log",
                     str(frames_log),
+                    "--node-phase",
+                    str(node_phase),
                 ],
                 stdin=subprocess.PIPE,
                 stdout=subprocess.PIPE,
@@ -258,9 +262,13 @@ def main() -> int:
     ap.add_argument("--express", action="store_true", help="Zenoh express publishers (no batching)")
     ap.add_argument("--skip-relay", action="store_true", help="do not measure the bare relay floor")
     ap.add_argument("--skip-batch", action="store_true", help="do not measure [zenoh] publish_batch_s = 0.01")
+    ap.add_argument("--skip-phase", action="store_true", help="do not measure the nodes out of step")
     args, _ = ap.parse_known_args()
     rows = []
     results = {"daemon": run_once(args, relay=False)}
+    if not args.skip_phase:
+        # two free-running nodes are usually not in step (their clocks drift apart by tens of ppm)
+        results["daemon, nodes out of step"] = run_once(args, relay=False, node_phase=0.43)
     if not args.skip_batch:
         results["daemon, batch 10 ms"] = run_once(args, relay=False, batch_s=0.01)
     if not args.skip_relay:
@@ -274,7 +282,7 @@ def main() -> int:
     print("latency: frame = write of the wheel's frame that completed the output -> subscriber (the issue's measure);")
     print("         age = end of the output's averaging interval -> subscriber (includes 4-sample packet filling)")
     print(
-        f"{'set-up':<22} {'msgs':>6} {'frame p50':>9} {'p99':>7} {'max':>7} {'age p50':>8} {'p99':>7}"
+        f"{'set-up':<26} {'msgs':>6} {'frame p50':>9} {'p99':>7} {'max':>7} {'age p50':>8} {'p99':>7}"
         f" {'CPU %':>6} {'RSS MB':>6} {'left Hz':>7}"
     )
     for name, r in results.items():
@@ -285,7 +293,7 @@ def main() -> int:
 
         rows.append((name, pct(lat, 99), r["cpu"]))
         print(
-            f"{name:<22} {lat.size:>6} {pct(lat, 50):>9.3f} {pct(lat, 99):>7.3f} {pct(lat, 100):>7.2f}"
+            f"{name:<26} {lat.size:>6} {pct(lat, 50):>9.3f} {pct(lat, 99):>7.3f} {pct(lat, 100):>7.2f}"
             f" {pct(age, 50):>8.3f} {pct(age, 99):>7.3f} {r['cpu']:>6.1f} {r['rss_mb']:>6.0f} {r['rate_left']:>7.1f}"
         )
     name, p99, cpu = rows[0]

@@ -127,6 +127,7 @@ class GatewayCore:
         self.first_fix_t: float | None = None
         self.last_heading: tuple[float, float, str] | None = None  # (t, yaw_enu, source)
         self.anchored = False
+        self._anchor_row: int | None = None
         self.anchor: dict[str, Any] | None = None
         self.fixes_fused = 0
         self._pose_period_s = 1.0 / cfg.zenoh.pose_rate_hz
@@ -283,7 +284,9 @@ class GatewayCore:
 
     def _odometry_outputs(self, t_host: float, rows: list[tuple[Any, ...]]) -> list[Output]:
         """One message per odometry row (t, x_m, y_m, yaw_enu, v_m_s, yaw_rate_rad_s, s_left_m, s_right_m)."""
-        frame = "utm" if self.anchored else "local"
+        # rows computed before the anchoring are local even when published after it ([zenoh] publish_batch_s)
+        first_utm = self._anchor_row if self._anchor_row is not None else math.inf
+        n0 = self.odom_rate.total
         out_ = self._out
         out = [
             out_(
@@ -298,10 +301,10 @@ class GatewayCore:
                     "yaw_rate_rad_s": r,
                     "s_left_m": sl,
                     "s_right_m": sr,
-                    "frame": frame,
+                    "frame": "utm" if n0 + i >= first_utm else "local",
                 },
             )
-            for t, x, y, yaw, v, r, sl, sr in rows
+            for i, (t, x, y, yaw, v, r, sl, sr) in enumerate(rows)
         ]
         self.odom_rate.add(len(out))
         return out
@@ -415,6 +418,7 @@ class GatewayCore:
             return
         x, y = float(self.last_fix["east_m"]), float(self.last_fix["north_m"])
         self.odometry.set_origin(x, y, yaw)
+        self._anchor_row = int(self.odometry.core.diagnostics()["outputs"])  # the first odometry row in UTM
         self.anchored = True
         self.anchor = {"x_m": x, "y_m": y, "yaw_enu": yaw, "heading_source": src, "t_host": t_host}
         log.info("dead reckoning anchored", extra=self.anchor)
@@ -644,7 +648,9 @@ class SerialReader(threading.Thread):
                 until = self.hold_until()
                 if until is not None:
                     pause = max(pause, min(until - now, MAX_HOLD_S))
-            if pause > 0.0:
+            if pause > MAX_HOLD_S:
+                stop.wait(pause)  # [zenoh] publish_batch_s: up to 0.5 s, so that a stop interrupts it
+            elif pause > 0.0:
                 self.holds += 1
                 self.held_s += pause
                 time.sleep(pause)

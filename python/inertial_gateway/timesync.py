@@ -53,8 +53,8 @@ class ClockSync:
     """Online estimate of ``t_host = a + (1 + d) * t_node`` for one clock, from (arrival, latest sample) pairs.
 
     ``update(t_host, t_node_s)`` takes one pair per received chunk: the host time the chunk arrived and the
-    node time of the newest sample it carried. ``map(t_node_s)`` converts node times (scalars or arrays) with the
-    current fit. Parameters: ``bin_s`` the node-time span of one envelope bin, ``window_s`` how much history the
+    node time of the newest sample it carried. ``map(t_node_s)`` converts one node time, ``map_array`` a 1-D
+    array of them, with the current fit. Parameters: ``bin_s`` the node-time span of one envelope bin, ``window_s`` how much history the
     drift fit uses, ``reset_threshold_s`` how far a pair may fall from the line before the estimate restarts,
     ``max_drift`` the largest believable |d| (a fit beyond it falls back to a pure offset).
     """

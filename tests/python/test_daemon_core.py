@@ -282,3 +282,16 @@ def test_hold_until_is_a_lower_bound_of_the_next_output() -> None:
         hold = core.hold_until()
     assert not early_with_output, (len(early_with_output), max(early_with_output))
     assert idle > 500 and idle_early > 0.5 * idle, (idle, idle_early)
+
+
+def test_odometry_frame_label_matches_its_coordinates_with_batched_publishing() -> None:
+    """With [zenoh] publish_batch_s, rows computed before the anchoring (first fix and heading) are published
+    after it: each row still says the frame its numbers are in."""
+    inputs = make_inputs(6.0, still=1.0, seed=4)
+    core = GatewayCore(_cfg(zenoh={"publish_batch_s": 0.3}))
+    odom = [p for k, p in run_core(core, inputs) if k == "odometry"]
+    assert core.anchored
+    frames = [p["frame"] for p in odom]
+    assert "local" in frames and "utm" in frames
+    for p in odom:
+        assert (abs(p["x_m"]) > 1e5) == (p["frame"] == "utm"), p  # UTM easting here is about 6.9e5 m

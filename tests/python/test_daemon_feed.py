@@ -128,6 +128,7 @@ def writer_main(argv: list[str]) -> int:
     ap.add_argument("--duration", type=float, default=120.0, help="safety stop")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--log", default="", help="JSON lines of wheel frame write times")
+    ap.add_argument("--node-phase", type=float, default=0.0, help="node 1's sampling phase, in packet periods")
     args = ap.parse_args(argv)
     rng = np.random.default_rng(args.seed)
 
@@ -147,6 +148,9 @@ def writer_main(argv: list[str]) -> int:
     start = time.time()
     period = SAMPLES_PER_PACKET / ODR_HZ
     next_packet = {0: 1, 1: 1}  # packets are written after their last sample
+    # sampling phase of each node in packet periods: two free-running nodes are not in step (the default 0
+    # puts both in step: the receiver then forwards their packets back to back, the worst case for reads)
+    phase = {0: 0.0, 1: args.node_phase % 1.0}
     next_gps = math.ceil(start * 5.0) / 5.0
     next_status = start + 1.0
     unplugged: dict[str, float] = {}
@@ -193,10 +197,10 @@ def writer_main(argv: list[str]) -> int:
                 del unplugged[which]
         # ------------------------------------------------------------------ wheels
         for node in (0, 1):
-            while next_packet[node] * period <= el:
+            while (next_packet[node] + phase[node]) * period <= el:
                 k = next_packet[node]
                 next_packet[node] += 1
-                t_first = (k - 1) * period
+                t_first = (k - 1 + phase[node]) * period
                 t_s = t_first + np.arange(SAMPLES_PER_PACKET) / ODR_HZ
                 omega = speed_m_s(t_s - args.still) / RADIUS_M
                 gyro = rng.normal(0.0, 0.004, (SAMPLES_PER_PACKET, 3))
@@ -244,7 +248,7 @@ def writer_main(argv: list[str]) -> int:
                     gps.write(ln)
                 stats["gps_lines"] += len(lines)
         # ------------------------------------------------------------------ sleep to the next packet
-        nxt = min(next_packet[0], next_packet[1]) * period + start
+        nxt = min(next_packet[n] + phase[n] for n in (0, 1)) * period + start
         time.sleep(max(0.0, min(nxt, next_gps) - time.time()))
     if log_fh is not None:
         log_fh.close()

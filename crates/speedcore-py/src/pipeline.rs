@@ -318,6 +318,8 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     c.set_item("WINDOW_SPAN_FACTOR", pipeline::WINDOW_SPAN_FACTOR)?;
     c.set_item("QUANT_RAD_S", pipeline::QUANT_RAD_S)?;
     c.set_item("MAX_LISTED", pipeline::MAX_LISTED)?;
+    c.set_item("MAX_HELD_GAP_S", pipeline::MAX_HELD_GAP_S)?;
+    c.set_item("MAX_ABS_TIME_S", pipeline::MAX_ABS_TIME_S)?;
     m.add("PIPELINE_CONSTANTS", c)?;
     Ok(())
 }

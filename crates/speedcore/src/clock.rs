@@ -8,7 +8,7 @@
 //! by least squares through the bin minima (two passes rejecting minima more than 3 MAD above the line), lowers
 //! the offset at once when a pair falls below the line, restarts on a pair far off the line (node reset, host
 //! clock step) and falls back to a pure offset when the fitted drift is beyond `max_drift`. [`MonotonicClamp`]
-//! keeps the mapped times of one source strictly increasing across refits.
+//! keeps the mapped times of one source increasing across refits (strictly when `min_step_s > 0`).
 //!
 //! Everything is a pure function of the pairs fed, in order (no clock is read), so replay reproduces it.
 use std::collections::VecDeque;
@@ -344,7 +344,8 @@ fn median(v: &mut [f64]) -> f64 {
     }
 }
 
-/// Keeps the mapped times of one source strictly increasing (by at least `min_step_s`) across calls and refits:
+/// Keeps the mapped times of one source increasing (by at least `min_step_s`; non-decreasing with 0) across calls
+/// and refits:
 /// a time that would go back is held at the previous one plus `min_step_s` (counted in `clamped`). After a
 /// restart of the clock estimate the order is forgotten.
 #[derive(Debug, Clone)]

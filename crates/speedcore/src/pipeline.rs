@@ -67,6 +67,11 @@ pub const QUANT_RAD_S: f64 = 1e-5;
 pub const QUANT_MAX: f64 = (1u64 << 24) as f64;
 /// Gaps, standstill runs and bias re-seeds listed in the diagnostics at most (all are counted).
 pub const MAX_LISTED: usize = 50;
+/// Over a silence of both wheels longer than this (s: a host clock step, the receiver unplugged) the odometry
+/// emits held rows for its last this-many seconds only; the steps before are counted in `frozen_steps`.
+pub const MAX_HELD_GAP_S: f64 = 10.0;
+/// Sample times beyond this magnitude (s; POSIX time is about 1.8e9) are not believable: dropped as invalid.
+pub const MAX_ABS_TIME_S: f64 = 1e11;
 
 /// Which rate filter a wheel runs.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -296,9 +301,13 @@ pub struct DistanceSample {
 /// One wheel's outputs at the output rate (appended by `feed`).
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct SpeedOutputs {
+    /// Interval centre j / rate on the common clock (s).
     pub t_s: Vec<f64>,
+    /// Mean wheel spin rate over the interval (rad/s, forward positive).
     pub omega_rad_s: Vec<f64>,
+    /// Mean bias estimate of the axle gyro over the interval (rad/s).
     pub bias_rad_s: Vec<f64>,
+    /// omega times the effective radius (m/s).
     pub speed_m_s: Vec<f64>,
 }
 
@@ -567,7 +576,10 @@ impl WheelPipeline {
         gyro_rad_s: [f64; 3],
         out: &mut SpeedOutputs,
     ) -> Option<DistanceSample> {
-        if !(t_s.is_finite() && gyro_rad_s.iter().all(|v| v.is_finite()) && t_s > self.t_last_s) {
+        if !(t_s.abs() <= MAX_ABS_TIME_S
+            && gyro_rad_s.iter().all(|v| v.is_finite())
+            && t_s > self.t_last_s)
+        {
             self.diag.dropped += 1;
             return None;
         }
@@ -713,17 +725,26 @@ fn check_rows(n_t: usize, n_gyro_values: usize) -> Result<()> {
 /// Dead reckoning outputs at the output rate (appended by `feed`); `s_*_m` are cumulative wheel distances.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct OdometryOutputs {
+    /// Grid time j / rate on the common clock (s).
     pub t_s: Vec<f64>,
+    /// Position (m) in the frame of the origin (`set_origin`: UTM once anchored).
     pub x_m: Vec<f64>,
+    /// Position (m), as `x_m`.
     pub y_m: Vec<f64>,
+    /// Heading, ENU (rad, counter-clockwise from east).
     pub yaw_enu_rad: Vec<f64>,
+    /// Speed over the grid step (m/s).
     pub v_m_s: Vec<f64>,
+    /// Yaw rate over the grid step (rad/s), from the wheel distances (eq. 16).
     pub yaw_rate_rad_s: Vec<f64>,
+    /// Cumulative distance of the left wheel (m).
     pub s_left_m: Vec<f64>,
+    /// Cumulative distance of the right wheel (m).
     pub s_right_m: Vec<f64>,
 }
 
 impl OdometryOutputs {
+    /// Empties every column (capacity kept).
     pub fn clear(&mut self) {
         for v in [
             &mut self.t_s,
@@ -751,11 +772,14 @@ impl OdometryOutputs {
 /// What one [`OdometryPipeline::feed`] completed: per-wheel speeds (0 left, 1 right) and dead reckoning.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct PipelineOutputs {
+    /// Speed outputs of the left (0) and right (1) wheel.
     pub speeds: [SpeedOutputs; 2],
+    /// Dead reckoning (eq. 16) on the grid.
     pub odom: OdometryOutputs,
 }
 
 impl PipelineOutputs {
+    /// Empties every column (capacity kept).
     pub fn clear(&mut self) {
         self.speeds[0].clear();
         self.speeds[1].clear();
@@ -769,7 +793,8 @@ pub struct OdometryDiagnostics {
     pub outputs: u64,
     /// Grid points beyond a wheel's last sample (its distance held), per wheel.
     pub held_outputs: [u64; 2],
-    /// Grid steps with both increments dropped (a long gap or a silent wheel).
+    /// Grid steps with both increments dropped (a long gap or a silent wheel), emitted as held rows or, beyond
+    /// `MAX_HELD_GAP_S` of a silence of both wheels, skipped.
     pub frozen_steps: u64,
 }
 
@@ -908,6 +933,17 @@ impl OdometryPipeline {
             return; // the next grid point is not reached (most samples)
         }
         let mut j = j_first;
+        // both wheels silent for long (a host clock step moves every mapped time at once): held rows for the
+        // last MAX_HELD_GAP_S only, not one per grid point of the whole silence
+        let j_skip = (t_end * rate).floor() as i64 - (MAX_HELD_GAP_S * rate).round() as i64;
+        if j_skip > j + 1 {
+            for (w, b) in self.bufs.iter().enumerate() {
+                self.s_grid_last_m[w] =
+                    Some(interp(b, (j_skip - 1) as f64 / rate, |p| p.t_s, |p| p.s_m));
+            }
+            self.diag.frozen_steps += (j_skip - j) as u64;
+            j = j_skip;
+        }
         while j as f64 / rate <= t_end {
             self.grid_step(j, &last_s, out);
             j += 1;
@@ -1272,6 +1308,34 @@ mod tests {
         })
         .unwrap();
         assert!(OdometryPipeline::new(WheelPipeline::new(s).unwrap(), other, 0.5).is_err());
+    }
+
+    #[test]
+    fn a_host_clock_step_does_not_flood_the_odometry() {
+        let (t, w, g) = two_wheels(&[(3.0, 0.0, 0.1), (3.0, 5.0, 0.1)]);
+        let n = t.len() / 2;
+        let mut t2 = t.clone();
+        for v in &mut t2[n..] {
+            *v += 3600.0; // both wheels' mapped times jump by an hour
+        }
+        let mut p = odometry(KF);
+        let mut out = PipelineOutputs::default();
+        p.feed(&t2, &w, &g, &mut out).unwrap();
+        let rows = out.odom.t_s.len();
+        assert!(
+            rows < 600 + (MAX_HELD_GAP_S * 100.0) as usize + 150,
+            "{rows} rows"
+        ); // not 360,000
+        assert!(out.odom.t_s.windows(2).all(|d| d[1] > d[0]));
+        let d = p.diagnostics();
+        assert!(d.frozen_steps >= 359_000, "{}", d.frozen_steps);
+        // the distance driven after the step still counts
+        assert!(out.odom.s_left_m.last().unwrap() > &1.0);
+        // absurd times are dropped, not looped over
+        let before = p.wheels[0].diagnostics().dropped;
+        p.feed(&[1e300, -1e300], &[0, 0], &[0.0; 6], &mut out)
+            .unwrap();
+        assert_eq!(p.wheels[0].diagnostics().dropped, before + 2);
     }
 
     #[test]

@@ -10,13 +10,15 @@
 //!
 //! The pipeline's outputs do not depend on how its input is chunked, so the outputs are a pure function of the
 //! byte stream and the arrival times, whatever the split into reads (replay reproduces them bit for bit).
-//! With `publish_batch_s > 0` the outputs are held until a read completes an output at least that much sample
-//! time after the previous release.
+//! With `publish_batch_s > 0` the completed outputs are held and released when the newest sample crosses an
+//! output edge at least that much sample time after the previous release.
 //!
 //! [`WheelStream::hold_until`] is the host time before which no read can complete an output (the serial reader
-//! sleeps until then): mapped sample times are a lower envelope of arrival times, so the packet that carries the
+//! sleeps until then, less `WAKE_MARGIN_S`): mapped sample times are a lower envelope of arrival times (to within
+//! the scatter of the bin minima about the fitted line, far below the margin), so the packet that carries the
 //! first sample past the next speed-interval edge `(k + 1/2) / rate` of a wheel, or past the next odometry grid
-//! point `j / rate` of the lagging wheel, cannot arrive before that edge.
+//! point `j / rate` of the lagging wheel, cannot arrive before that edge. The packet period is taken from the
+//! node's last packet (its samples times their interval), assuming the next packets carry as many samples.
 //!
 //! The pipeline is borrowed per call rather than owned, so that its owner (the Python `pipeline.OdometryPipeline`)
 //! keeps anchoring it (`set_origin`) and reporting its diagnostics.
@@ -73,20 +75,22 @@ impl StreamSettings {
 pub struct GapEvent {
     /// Wheel index (0 left, 1 right).
     pub wheel: usize,
+    /// Its node id (docs/protocol.md header).
     pub node: u8,
     /// Missing packets.
     pub lost: u16,
-    /// Host time of the wheel's last sample before the gap (None if it had none).
+    /// Host time (s) of the wheel's last sample before the gap (None if it had none).
     pub t_start: Option<f64>,
-    /// Host time of the first sample after the gap (None if the node clock is not mapped yet).
+    /// Host time (s) of the first sample after the gap (None if the node clock is not mapped yet).
     pub t_end: Option<f64>,
-    /// Arrival of the chunk that revealed the gap.
+    /// Arrival host time (s) of the chunk that revealed the gap.
     pub t_host: f64,
 }
 
 /// What a chunk revealed besides samples, for the log (counters and status are kept in [`WheelCounters`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum StreamEvent {
+    /// Packets of a wheel were lost.
     Gap(GapEvent),
     /// Wheel `wheel`'s node restarted.
     Reset {
@@ -99,29 +103,38 @@ pub enum StreamEvent {
 /// A node STATUS packet as received.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct NodeStatusReport {
+    /// The packet's sequence number.
     pub seq: u16,
+    /// Node clock (s, unwrapped) at the packet.
     pub t_node_s: f64,
+    /// Receiver clock (s, unwrapped) when it arrived.
     pub t_rx_s: f64,
+    /// Battery, resets, sensor, radio and FIFO counters.
     pub status: NodeStatus,
 }
 
 /// Per-wheel counters (what the daemon's diagnostics report).
 #[derive(Debug, Clone, PartialEq)]
 pub struct WheelCounters {
+    /// The wheel's node id.
     pub node: u8,
     /// Samples decoded.
     pub samples: u64,
-    /// Arrival host time of the last chunk with samples of this wheel.
+    /// Arrival host time (s) of the last chunk with samples of this wheel.
     pub last_arrival: Option<f64>,
-    /// Mapped host time of the newest sample.
+    /// Mapped host time (s) of the newest sample.
     pub last_sample_t: Option<f64>,
+    /// Packets lost in radio gaps, in total.
     pub lost_packets: u64,
     /// Lost packets not yet reported with a speed output.
     pub lost_unreported: u64,
+    /// Radio gaps seen.
     pub gap_events: u64,
     /// The newest gaps (at most [`MAX_GAPS_REPORTED`]).
     pub gaps: VecDeque<GapEvent>,
+    /// Restarts of the node seen (its clock went back, or a new reset count).
     pub node_resets: u64,
+    /// The node's latest STATUS packet.
     pub status: Option<NodeStatusReport>,
 }
 
@@ -149,12 +162,14 @@ pub struct StreamOutputs {
     pub speeds: [SpeedOutputs; 2],
     /// Lost packets to report with the first speed output of each wheel (0 when it has none).
     pub lost_first: [u64; 2],
+    /// Dead reckoning rows (eq. 16) completed.
     pub odom: OdometryOutputs,
     /// Gaps and resets of the chunk, in stream order.
     pub events: Vec<StreamEvent>,
 }
 
 impl StreamOutputs {
+    /// Empties every column and the events (capacity kept).
     pub fn clear(&mut self) {
         self.speeds[0].clear();
         self.speeds[1].clear();
