@@ -27,7 +27,9 @@ use std::collections::VecDeque;
 use crate::clock::{ClockSettings, ClockState, MonotonicMapper};
 use crate::decoder::{Event, FrameDecoder, Samples, Stats};
 use crate::error::{Error, Result};
-use crate::pipeline::{OdometryOutputs, OdometryPipeline, PipelineOutputs, SpeedOutputs};
+use crate::pipeline::{
+    OdometryOutputs, OdometryPipeline, PipelineOutputs, SpeedOutputs, SILENT_WHEEL_S,
+};
 use crate::protocol::{NodeStatus, ReceiverStatus, NODE_COUNT};
 
 /// Gap events kept per wheel for diagnostics (the newest).
@@ -600,6 +602,15 @@ impl WheelStream {
                 edges[lag] = Some(edges[lag].map_or(t_grid, |e| e.min(t_grid)));
             }
         }
+        if let (Some(a), Some(b)) = (n0, n1) {
+            if (a - b).abs() >= SILENT_WHEEL_S {
+                // one wheel silent: the grid advances with the leading one, SILENT_WHEEL_S behind it
+                let lead_w = if a >= b { 0 } else { 1 };
+                let t_grid =
+                    (((lead - SILENT_WHEEL_S) * rate).floor() + 1.0) / rate + SILENT_WHEEL_S;
+                edges[lead_w] = Some(edges[lead_w].map_or(t_grid, |e| e.min(t_grid)));
+            }
+        }
         let mut due = f64::INFINITY;
         for (w, e) in edges.iter().enumerate() {
             let (Some(t_new), Some(mut edge)) = (self.newest[w], *e) else {
@@ -893,6 +904,29 @@ mod tests {
         }
         assert_eq!(early_with_output, 0);
         assert!(idle > 300 && 2 * idle_early > idle, "{idle} {idle_early}");
+    }
+
+    #[test]
+    fn hold_until_follows_the_odometry_grid_with_one_wheel_silent() {
+        // the right node goes silent after 3 s: odometry rows then come SILENT_WHEEL_S behind the left wheel
+        let drop: Vec<(u8, usize)> = (1245..4000).map(|k| (1u8, k)).collect();
+        let f = frames(8.0, &[0, 1], &drop, 7);
+        let r = reads(&f, 1e-3);
+        let mut s = stream();
+        let mut p = pipeline();
+        let mut out = StreamOutputs::default();
+        let mut hold: Option<f64> = None;
+        let (mut rows, mut early) = (0, 0);
+        for (t, data) in &r {
+            s.feed(*t, data, &mut p, &mut out).unwrap();
+            if *t - r[0].0 > 5.0 && !out.odom.is_empty() {
+                rows += 1;
+                early += hold.is_some_and(|h| *t < h) as usize;
+            }
+            hold = s.hold_until();
+        }
+        assert!(rows > 100, "{rows}");
+        assert_eq!(early, 0);
     }
 
     #[test]
