@@ -31,7 +31,6 @@ import argparse
 import bisect
 import json
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -44,6 +43,9 @@ import psutil
 
 ROOT = Path(__file__).resolve().parents[1]
 FEED = ROOT / "tests" / "python" / "test_daemon_feed.py"
+sys.path.insert(0, str(FEED.parent))  # the feeder's port helpers, shared with the tests
+from test_daemon_feed import free_port, wait_listening
+
 OUTPUT_RATE_HZ = 100.0  # [filter] output_rate_hz (default)
 
 RELAY = r"""
@@ -73,27 +75,6 @@ while True:
     if d:
         pub.put(json.dumps({"t_host": time.time(), "n": len(d)}))
 """
-
-
-def free_port() -> int:
-    while True:
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            port = int(s.getsockname()[1])
-        if port != 7447:
-            return port
-
-
-def wait_listening(port: int, proc: subprocess.Popen[Any], timeout: float = 30.0) -> None:
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        if proc.poll() is not None:
-            raise RuntimeError("process exited at start")
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.05)
-    raise RuntimeError("not listening")
 
 
 def _config(tmp: Path, port: int, wheels: Path, gps: Path, record: bool, express: bool, batch_s: float) -> Path:

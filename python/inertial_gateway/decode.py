@@ -35,17 +35,6 @@ FRAME_SKIP_KEYS = (
     "duplicates",
     "node_resets",
 )
-GNSS_SKIP_KEYS = (
-    "checksum_errors",
-    "no_checksum",
-    "malformed",
-    "unsupported",
-    "too_long",
-    "garbage",
-    "comments",
-    "bytes_skipped",
-    "duplicate_epochs",
-)
 CHUNK = 1 << 20
 
 
@@ -181,7 +170,7 @@ def decode_gnss(
         "bytes": total,
         "lines": stats["lines"],
         **counts,
-        "skipped": {k: stats[k] for k in GNSS_SKIP_KEYS if stats.get(k)},
+        "skipped": {k: stats[k] for k in GnssParser.SKIP_KEYS if stats.get(k)},
         "stats": stats,
     }
 

@@ -210,6 +210,9 @@ class GnssParser:
         "headings",
         "duplicate_epochs",
     )
+    # the counters of what was read and used; every other counter counts something skipped (and why)
+    _USED_KEYS = ("lines", "sentences_ok", "fixes", "headings")
+    SKIP_KEYS = tuple(sorted(set(_STAT_KEYS) - set(_USED_KEYS), key=_STAT_KEYS.index))
 
     def __init__(self, format: str = "nmea", date: _dt.date | None = None, require_checksum: bool = True) -> None:
         if format not in FORMATS:

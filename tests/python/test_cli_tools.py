@@ -6,7 +6,6 @@ from __future__ import annotations
 import itertools
 import json
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -16,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from pynmeagps.nmeahelpers import calc_checksum
+from test_daemon_feed import free_port
 
 from inertial_gateway.client import GatewayClient, GpsFix, HeadingMsg, Odometry, Pose, WheelSpeed, parse_payload
 
@@ -229,12 +229,6 @@ while not stop.is_set():
     time.sleep(0.01)
 out.close()
 """
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class Publisher:

@@ -28,20 +28,11 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from test_daemon_feed import free_port, wait_listening
 
 HERE = Path(__file__).resolve().parent
 FEED = HERE / "test_daemon_feed.py"
 PREFIX = "vehicle/e2e"
-
-
-def free_port() -> int:
-    """A free TCP port on 127.0.0.1 (never Zenoh's 7447)."""
-    while True:
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            port = int(s.getsockname()[1])
-        if port != 7447:
-            return port
 
 
 def write_config(tmp: Path, port: int, wheels: Path, gps: Path | None, record: bool = True) -> Path:
@@ -121,17 +112,6 @@ def procs() -> Iterator[list[Proc]]:
     finally:
         for p in reversed(started):
             p.close()
-
-
-def wait_listening(port: int, daemon: subprocess.Popen[Any], timeout: float = 30.0) -> None:
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        assert daemon.poll() is None, "daemon exited at start"
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.1)
-    raise AssertionError("daemon does not listen")
 
 
 def read_samples(path: Path) -> list[dict[str, Any]]:

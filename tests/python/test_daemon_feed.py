@@ -25,6 +25,8 @@ import json
 import math
 import os
 import select
+import socket
+import subprocess
 import sys
 import time
 import tty
@@ -40,6 +42,29 @@ RADIUS_M = 0.1651
 LAT0, LON0 = 48.137, 11.575  # UTM zone 32N
 ACCEL_M_S2 = 1.0
 V_MAX_M_S = 5.0
+
+
+def free_port() -> int:
+    """A free TCP port on 127.0.0.1 (never Zenoh's 7447, which a daemon on the machine may hold)."""
+    while True:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = int(s.getsockname()[1])
+        if port != 7447:
+            return port
+
+
+def wait_listening(port: int, proc: subprocess.Popen[Any], timeout: float = 30.0) -> None:
+    """Wait until ``proc`` accepts TCP connections on 127.0.0.1:``port`` (raises if it exits or times out)."""
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if proc.poll() is not None:
+            raise RuntimeError(f"process exited at start (code {proc.returncode})")
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.05)
+    raise RuntimeError(f"nothing listens on port {port} after {timeout} s")
 
 
 def nmea(body: str) -> bytes:

@@ -404,11 +404,7 @@ impl PyWheelStream {
     /// The decoder's counters (as FrameDecoder.stats).
     #[getter]
     fn decoder_stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let d = PyDict::new(py);
-        for (k, v) in self.inner.decoder_stats().fields() {
-            d.set_item(k, v)?;
-        }
-        Ok(d)
+        crate::wire::stats_dict(py, self.inner.decoder_stats())
     }
 
     /// The receiver's last RECEIVER_STATUS (uptime_ms, packets_rx, rx_overflows, serial_drops, bad_packets,
@@ -419,13 +415,7 @@ impl PyWheelStream {
             return Ok(None);
         };
         let d = PyDict::new(py);
-        d.set_item("uptime_ms", s.uptime_ms)?;
-        d.set_item("packets_rx", s.packets_rx)?;
-        d.set_item("rx_overflows", s.rx_overflows)?;
-        d.set_item("serial_drops", s.serial_drops)?;
-        d.set_item("bad_packets", s.bad_packets)?;
-        d.set_item("fw_version", s.fw_version)?;
-        d.set_item("channel", s.channel)?;
+        crate::wire::set_receiver_status(&d, s)?;
         Ok(Some(d))
     }
 

@@ -7,7 +7,7 @@ use pyo3::exceptions::PyTypeError;
 use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict, PyList};
 
-use speedcore::decoder::{Event, FrameDecoder as Decoder, Samples};
+use speedcore::decoder::{Event, FrameDecoder as Decoder, Samples, Stats};
 use speedcore::encoder::{self, FrameEncoder as Encoder};
 use speedcore::protocol::{NodeStatus, ReceiverStatus, PROTOCOL_VERSION};
 
@@ -153,13 +153,7 @@ impl PyFrameDecoder {
                 }
                 Event::ReceiverStatus(s) => {
                     d.set_item("kind", "receiver_status")?;
-                    d.set_item("uptime_ms", s.uptime_ms)?;
-                    d.set_item("packets_rx", s.packets_rx)?;
-                    d.set_item("rx_overflows", s.rx_overflows)?;
-                    d.set_item("serial_drops", s.serial_drops)?;
-                    d.set_item("bad_packets", s.bad_packets)?;
-                    d.set_item("fw_version", s.fw_version)?;
-                    d.set_item("channel", s.channel)?;
+                    set_receiver_status(&d, &s)?;
                 }
                 Event::Gap {
                     node,
@@ -186,11 +180,7 @@ impl PyFrameDecoder {
     /// bytes_in, bytes_ok and events_dropped.
     #[getter]
     fn stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let d = PyDict::new(py);
-        for (k, v) in self.inner.stats().fields() {
-            d.set_item(k, v)?;
-        }
-        Ok(d)
+        stats_dict(py, self.inner.stats())
     }
 
     /// Forget partial frames and per-node state (counters are kept).
@@ -367,4 +357,24 @@ pub(crate) fn set_node_status(d: &Bound<'_, PyDict>, s: &NodeStatus) -> PyResult
     d.set_item("tx_failures", s.tx_failures)?;
     d.set_item("fifo_overflows", s.fifo_overflows)?;
     d.set_item("fw_version", s.fw_version)
+}
+
+/// The fields of a RECEIVER_STATUS frame (docs/protocol.md) into a dict.
+pub(crate) fn set_receiver_status(d: &Bound<'_, PyDict>, s: &ReceiverStatus) -> PyResult<()> {
+    d.set_item("uptime_ms", s.uptime_ms)?;
+    d.set_item("packets_rx", s.packets_rx)?;
+    d.set_item("rx_overflows", s.rx_overflows)?;
+    d.set_item("serial_drops", s.serial_drops)?;
+    d.set_item("bad_packets", s.bad_packets)?;
+    d.set_item("fw_version", s.fw_version)?;
+    d.set_item("channel", s.channel)
+}
+
+/// The decoder's counters (docs/protocol.md section 3) as a dict.
+pub(crate) fn stats_dict<'py>(py: Python<'py>, stats: &Stats) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    for (k, v) in stats.fields() {
+        d.set_item(k, v)?;
+    }
+    Ok(d)
 }
