@@ -74,12 +74,8 @@ def write_report(
     ax.set_xlabel(f"east - {e0:.0f} (m, UTM)")
     ax.set_ylabel(f"north - {n0:.0f} (m, UTM)")
     ax.set_title(f"{name}: trajectory")
-    ax.grid(True, alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "trajectory.png")
-    plt.close(fig)
-    written.append("trajectory.png")
+    _style(ax)
+    written.append(_save(fig, out, "trajectory.png"))
 
     # --- speeds and bias
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(10, 6.5), dpi=110, sharex=True, height_ratios=(3, 1.3))
@@ -97,16 +93,11 @@ def write_report(
         a1.plot(tt, vr, color="darkred", lw=0.8, ls="--", label="right (truth)")
     a1.set_ylabel("wheel speed (m/s)")
     a1.set_title(f"{name}: wheel speeds")
-    a1.grid(True, alpha=0.3)
-    a1.legend(loc="best", fontsize=8, ncol=2)
+    _style(a1, ncol=2)
     a2.set_ylabel("axle bias (rad/s)")
     a2.set_xlabel("t (s)")
-    a2.grid(True, alpha=0.3)
-    a2.legend(loc="best", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "speeds.png")
-    plt.close(fig)
-    written.append("speeds.png")
+    _style(a2)
+    written.append(_save(fig, out, "speeds.png"))
 
     # --- errors against truth
     if truth is not None:
@@ -133,13 +124,23 @@ def write_report(
         ax.set_xlabel("t (s)")
         ax.set_ylabel("position error (m)")
         ax.set_title(f"{name}: position error against truth")
-        ax.grid(True, alpha=0.3)
-        ax.legend(loc="best", fontsize=8)
-        fig.tight_layout()
-        fig.savefig(out / "errors.png")
-        plt.close(fig)
-        written.append("errors.png")
+        _style(ax)
+        written.append(_save(fig, out, "errors.png"))
     return written
+
+
+def _style(ax: Any, ncol: int = 1) -> None:
+    """The look every plot axis shares: light grid, small legend."""
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=8, ncol=ncol)
+
+
+def _save(fig: Any, out: Path, name: str) -> str:
+    """Lay out, write ``out / name`` and free the figure; returns ``name``."""
+    fig.tight_layout()
+    fig.savefig(out / name)
+    plt.close(fig)
+    return name
 
 
 def _fmt(v: Any) -> str:
