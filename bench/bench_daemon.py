@@ -135,6 +135,21 @@ def _latencies(
     return np.array(lat), np.array(age)
 
 
+def _thread_cpu_s(pid: int) -> dict[str, float]:
+    """CPU seconds (user + system) of each thread of ``pid``, summed by thread name (/proc/<pid>/task)."""
+    tick = os.sysconf("SC_CLK_TCK")
+    out: dict[str, float] = {}
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            stat = Path(f"/proc/{pid}/task/{tid}/stat").read_text()
+        except OSError:
+            continue
+        name = stat[stat.index("(") + 1 : stat.rindex(")")]
+        fields = stat[stat.rindex(")") + 2 :].split()
+        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+    return out
+
+
 def run_once(args: argparse.Namespace, relay: bool, batch_s: float = 0.0, node_phase: float = 0.0) -> dict[str, Any]:
     env = {**os.environ, "RUST_LOG": "error"}
     with tempfile.TemporaryDirectory(prefix="bench-daemon-") as tmp_s:
@@ -204,11 +219,14 @@ def run_once(args: argparse.Namespace, relay: bool, batch_s: float = 0.0, node_p
             json.loads(sub.stdout.readline())
             time.sleep(args.warmup)
             ps = psutil.Process(target.pid)
+            th0 = _thread_cpu_s(target.pid)
             c0, w0 = ps.cpu_times(), time.monotonic()
             t_window = time.time()
             time.sleep(args.duration)
             c1, w1 = ps.cpu_times(), time.monotonic()
+            th1 = _thread_cpu_s(target.pid)
             cpu = 100.0 * ((c1.user + c1.system) - (c0.user + c0.system)) / (w1 - w0)
+            threads = {k: 100.0 * (v - th0.get(k, 0.0)) / (w1 - w0) for k, v in th1.items()}
             rss = ps.memory_info().rss / 1e6
             assert sub.stdin is not None
             sub.stdin.write("stop\n")
@@ -227,7 +245,8 @@ def run_once(args: argparse.Namespace, relay: bool, batch_s: float = 0.0, node_p
                         n_window += json.loads(line)["tr"] >= t_window
                     except json.JSONDecodeError:
                         pass
-            return {"lat": lat, "age": age, "cpu": cpu, "rss_mb": rss, "rate_left": n_window / args.duration}
+            return {"lat": lat, "age": age, "cpu": cpu, "rss_mb": rss, "rate_left": n_window / args.duration,
+                    "threads": threads}
         finally:
             for p in reversed(started):
                 if p.poll() is None:
@@ -277,6 +296,11 @@ def main() -> int:
             f"{name:<26} {lat.size:>6} {pct(lat, 50):>9.3f} {pct(lat, 99):>7.3f} {pct(lat, 100):>7.2f}"
             f" {pct(age, 50):>8.3f} {pct(age, 99):>7.3f} {r['cpu']:>6.1f} {r['rss_mb']:>6.0f} {r['rate_left']:>7.1f}"
         )
+    for name, r in results.items():
+        if "relay" in name:
+            continue
+        busy = sorted(((v, k) for k, v in r["threads"].items() if v >= 0.05), reverse=True)
+        print(f"  {name}: CPU by thread, %: " + ", ".join(f"{k} {v:.1f}" for v, k in busy))
     name, p99, cpu = rows[0]
     print(
         f"targets ({name}): p99 < 2 ms: {'met' if p99 < 2.0 else 'NOT met'} ({p99:.3f} ms); "

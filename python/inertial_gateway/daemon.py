@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from .config import ConfigError, GatewayConfig, SerialPortConfig, load_gateway
-from .diagnostics import ProcessMetrics, RateMeter, json_safe, setup_logging
+from .diagnostics import ProcessMetrics, RateMeter, json_safe, name_os_thread, setup_logging
 from .timesync import ClockSync
 
 log = logging.getLogger("inertial_gateway.daemon")
@@ -577,6 +577,7 @@ class SerialReader(threading.Thread):
     def run(self) -> None:
         import serial
 
+        name_os_thread(self.name)
         backoff = 0.05
         while not self.stop_event.is_set():
             self.heartbeat = time.monotonic()
@@ -703,6 +704,7 @@ class RecordingWriter(threading.Thread):
                     log.error("recording write failed", extra={"path": str(self.path), "error": repr(exc)})
 
     def run(self) -> None:
+        name_os_thread(self.name)
         while not self._done.wait(self.POLL_S):
             self._drain()
         self._drain()

@@ -59,6 +59,20 @@ def json_safe(obj: Any) -> Any:
     return obj
 
 
+def name_os_thread(name: str) -> None:
+    """Give the calling thread ``name`` at the OS level (Linux: at most 15 bytes), so that ``top -H``, ``ps -L``
+    and /proc/<pid>/task/*/comm tell the daemon's threads apart (Python 3.11 names only its own objects)."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(15, name.encode()[:15], 0, 0, 0)  # PR_SET_NAME
+    except (OSError, AttributeError):
+        pass
+
+
 class ProcessMetrics:
     """CPU (percent of one core, averaged since the previous call), resident memory and thread count."""
 

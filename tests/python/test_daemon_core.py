@@ -295,3 +295,22 @@ def test_odometry_frame_label_matches_its_coordinates_with_batched_publishing() 
     assert "local" in frames and "utm" in frames
     for p in odom:
         assert (abs(p["x_m"]) > 1e5) == (p["frame"] == "utm"), p  # UTM easting here is about 6.9e5 m
+
+
+def test_daemon_threads_carry_their_names_at_the_os_level() -> None:
+    """`top -H` and /proc show the daemon's threads by name (serial-wheels, recorder, ...), not all as python."""
+    import threading
+    from pathlib import Path
+
+    from inertial_gateway.diagnostics import name_os_thread
+
+    seen: list[str] = []
+
+    def body() -> None:
+        name_os_thread("serial-wheels-and-more")  # longer than Linux's 15 bytes: cut
+        seen.append(Path(f"/proc/self/task/{threading.get_native_id()}/comm").read_text().strip())
+
+    t = threading.Thread(target=body)
+    t.start()
+    t.join()
+    assert seen == ["serial-wheels-a"]
