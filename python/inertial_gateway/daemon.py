@@ -239,8 +239,8 @@ class GatewayCore:
         """Host time before which no wheel bytes can complete an output, less a wake-up margin; None: unknown.
 
         Mapped sample times are a lower envelope of arrival times (`timesync`), so the packet that carries the
-        first sample past the next speed-interval edge (t_j + T/2) of a wheel, or past the next odometry grid
-        point t_j of the lagging wheel, cannot arrive before that edge. The serial reader may sleep until then
+        first sample past a wheel's next grid point t_j (where its speed interval ends and, for the lagging wheel,
+        the next odometry row is due) cannot arrive before that point. The serial reader may sleep until then
         and take the frames that came meanwhile in one read: the output is as early as before, for fewer reads
         (each read of a pty or USB port costs a wake-up). A wheel well behind the other (silent, or
         resynchronising) does not count; no wheel known: None (read at once). Computed by

@@ -21,10 +21,11 @@ Per wheel (`WheelPipeline`):
 4. the rate filter on the axle rate: `speedcore.KalmanRate` (eqs. 4-12) or `speedcore.RlsRate` (eqs. 13-14) per
    ``filt.kind`` (the RLS forgetting factor is configured per sample at 1660 Hz and rescaled to the data's rate,
    keeping its memory in seconds);
-5. output at ``filt.output_rate_hz`` on the grid t_j = j / rate of the common clock: each output is the average over
-   [t_j - T/2, t_j + T/2] (T = 1 / rate) of the per-sample estimate, taken as the difference of its running integral
-   (trapezoids on the wheel's own timestamps) interpolated linearly at the interval edges. Speed = omega * effective
-   radius.
+5. output at ``filt.output_rate_hz``: each output is the average over a grid interval [t_j, t_j + T] (t_j = j / rate
+   of the common clock, T = 1 / rate) of the per-sample estimate, stamped at its centre t_j + T/2, taken as the
+   difference of its running integral (trapezoids on the wheel's own timestamps) interpolated linearly at the
+   interval edges. Speed = omega * effective radius. The intervals end on the odometry grid: a wheel's speed and
+   the odometry row of the same grid point are complete at the same sample (the daemon publishes them together).
 
 Samples whose time does not increase, or whose time or gyro values are not finite, are dropped (counted in
 ``diagnostics()["dropped_non_increasing"]``).

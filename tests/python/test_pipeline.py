@@ -194,7 +194,7 @@ def test_kf_and_rls_both_track_the_simulated_wheel_speeds(short_sim: sim.Drive) 
 
 
 @pytest.mark.parametrize("rate_hz,out_hz", [(120.0, 100.0), (1660.0, 100.0), (208.0, 250.0)])
-def test_outputs_sit_on_multiples_of_the_output_period_whatever_the_sample_rate(rate_hz: float, out_hz: float) -> None:
+def test_outputs_sit_on_the_output_grid_whatever_the_sample_rate(rate_hz: float, out_hz: float) -> None:
     segs = [(3.0, 0.0, (0.0, 0.0, 0.01)), (5.0, 8.0, (0.0, 0.0, 0.01))]
     t_l, g_l, _ = _synthetic_wheel(rate_hz, segs, "+z", seed=1, t0=1000.0037)
     t_r, g_r, _ = _synthetic_wheel(rate_hz, segs, "-z", seed=2, t0=1000.0041)
@@ -205,11 +205,12 @@ def test_outputs_sit_on_multiples_of_the_output_period_whatever_the_sample_rate(
     vehicle = VehicleConfig(track_width_m=0.555, left=WheelConfig(RADIUS_M, "+z", 0), right=WheelConfig(RADIUS_M, "-z", 1))
     pipe = OdometryPipeline(vehicle, FilterConfig(output_rate_hz=out_hz), rate_hz)
     out = pipe.feed(t[order], w[order], g[order])
-    for series in (out.speeds["left"].t, out.speeds["right"].t, out.odom.t):
-        j = np.rint(series * out_hz)
-        assert np.array_equal(series, j / out_hz)
+    # odometry on the grid j / rate; speeds average the grid intervals [j, j + 1] / rate, stamped at their centres
+    for series, half in ((out.speeds["left"].t, 0.5), (out.speeds["right"].t, 0.5), (out.odom.t, 0.0)):
+        j = np.rint(series * out_hz - half)
+        assert np.array_equal(series, (j + half) / out_hz)
         assert np.all(np.diff(j) == 1)
-        assert series[0] >= 1000.0037 and series[-1] <= t.max()
+        assert series[0] - half / out_hz >= 1000.0037 and series[-1] + half / out_hz <= t.max()
     # speed = omega * radius, and cruising reads 8 rad/s
     b = out.speeds["left"]
     assert np.allclose(b.speed_m_s, b.omega_rad_s * RADIUS_M, rtol=0, atol=1e-12)

@@ -23,10 +23,12 @@
 //! 4. the rate filter: [`KalmanRate`] (eqs. 4-12) or [`RlsRate`] (eqs. 13-14; the forgetting factor, given per
 //!    sample at [`RLS_REFERENCE_RATE_HZ`], is rescaled to the data's rate keeping its memory in seconds);
 //! 5. running integrals of omega and of the bias by trapezoids on the wheel's own timestamps; an interval longer
-//!    than [`GAP_BRIDGE_S`] is not bridged (the integral is held); outputs at `output_rate_hz` on the grid
-//!    `t_j = j / rate`, each the average over `[t_j - T/2, t_j + T/2]` from the running integral interpolated
-//!    linearly at the edges, emitted as soon as a sample reaches the upper edge, skipped when a long gap
-//!    overlaps the interval. Speed = omega * effective radius.
+//!    than [`GAP_BRIDGE_S`] is not bridged (the integral is held); outputs at `output_rate_hz`, each the
+//!    average over a grid interval `[t_j, t_j + T]` (`t_j = j / rate`, T = 1 / rate) stamped at its centre
+//!    `t_j + T/2`, from the running integral interpolated linearly at the edges, emitted as soon as a sample
+//!    reaches the upper edge, skipped when a long gap overlaps the interval. Speed = omega * effective radius.
+//!    The intervals end on the odometry grid, so a wheel's speed and the odometry row of the same grid point
+//!    complete with the same sample (one publication burst per period in the daemon).
 //!
 //! Both wheels: each wheel's cumulative distance (integral times radius) is interpolated at the grid points
 //! `t_j`; the increments drive [`DeadReckoning`] (eq. 16). Steps overlapping a long gap of either wheel (or
@@ -301,7 +303,7 @@ pub struct DistanceSample {
 /// One wheel's outputs at the output rate (appended by `feed`).
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct SpeedOutputs {
-    /// Interval centre j / rate on the common clock (s).
+    /// Interval centre (j + 1/2) / rate on the common clock (s).
     pub t_s: Vec<f64>,
     /// Mean wheel spin rate over the interval (rad/s, forward positive).
     pub omega_rad_s: Vec<f64>,
@@ -382,7 +384,7 @@ pub struct WheelPipeline {
     long_gaps_total: u64,
     buf: VecDeque<IntegralSample>,
     j_next: Option<i64>,
-    next_upper_edge_s: f64, // (j_next + 1/2) / rate: the newest sample must reach it to complete an output
+    next_upper_edge_s: f64, // (j_next + 1) / rate: the newest sample must reach it to complete an output
     diag: WheelDiagnostics,
 }
 
@@ -662,7 +664,7 @@ impl WheelPipeline {
         })
     }
 
-    /// Outputs of the intervals [t_j - T/2, t_j + T/2] that the newest sample has completed.
+    /// Outputs of the intervals [t_j, t_j + T] (stamped t_j + T/2) that the newest sample has completed.
     #[inline]
     fn emit(&mut self, out: &mut SpeedOutputs) {
         let rate = self.settings.output_rate_hz;
@@ -672,12 +674,12 @@ impl WheelPipeline {
         }
         let j_first = match self.j_next {
             Some(j) => j,
-            None => first_grid_index(self.buf[0].t_s, rate, -0.5),
+            None => first_grid_index(self.buf[0].t_s, rate, 0.0),
         };
         let mut j = j_first;
-        while (j as f64 + 0.5) / rate <= t_new {
-            let hi = (j as f64 + 0.5) / rate;
-            let lo = (j as f64 - 0.5) / rate;
+        while (j + 1) as f64 / rate <= t_new {
+            let hi = (j + 1) as f64 / rate;
+            let lo = j as f64 / rate;
             let buf = &self.buf;
             // a long gap between the samples around the interval: no output
             let i_lo = buf.partition_point(|s| s.t_s <= lo).saturating_sub(1);
@@ -688,7 +690,7 @@ impl WheelPipeline {
                 let be_hi = interp(buf, hi, |s| s.t_s, |s| s.beta_rad);
                 let be_lo = interp(buf, lo, |s| s.t_s, |s| s.beta_rad);
                 let omega = (th_hi - th_lo) * rate;
-                out.t_s.push(j as f64 / rate);
+                out.t_s.push((j as f64 + 0.5) / rate);
                 out.omega_rad_s.push(omega);
                 out.bias_rad_s.push((be_hi - be_lo) * rate);
                 out.speed_m_s.push(omega * self.settings.radius_m);
@@ -699,10 +701,10 @@ impl WheelPipeline {
             j += 1;
         }
         self.j_next = Some(j);
-        self.next_upper_edge_s = (j as f64 + 0.5) / rate;
+        self.next_upper_edge_s = (j + 1) as f64 / rate;
         if j > j_first {
             // keep from the last sample at or before the next interval's lower edge (later samples are after it)
-            let lo_next = (j as f64 - 0.5) / rate;
+            let lo_next = j as f64 / rate;
             while self.buf.len() >= 2 && self.buf[1].t_s <= lo_next {
                 self.buf.pop_front();
             }

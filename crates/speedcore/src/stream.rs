@@ -16,8 +16,9 @@
 //! [`WheelStream::hold_until`] is the host time before which no read can complete an output (the serial reader
 //! sleeps until then, less `WAKE_MARGIN_S`): mapped sample times are a lower envelope of arrival times (to within
 //! the scatter of the bin minima about the fitted line, far below the margin), so the packet that carries the
-//! first sample past the next speed-interval edge `(k + 1/2) / rate` of a wheel, or past the next odometry grid
-//! point `j / rate` of the lagging wheel, cannot arrive before that edge. The packet period is taken from the
+//! first sample past the next speed-interval edge `(k + 1) / rate` of a wheel, or past the next odometry grid
+//! point `j / rate` of the lagging wheel, cannot arrive before that edge (the speed intervals end on the grid:
+//! with the nodes in step one read completes both speeds and the odometry row). The packet period is taken from the
 //! node's last packet (its samples times their interval), assuming the next packets carry as many samples.
 //!
 //! The pipeline is borrowed per call rather than owned, so that its owner (the Python `pipeline.OdometryPipeline`)
@@ -543,7 +544,7 @@ impl WheelStream {
         for (w, t_new) in chunk_newest.iter().enumerate() {
             if let Some(t) = *t_new {
                 self.newest[w] = Some(t);
-                let k = (t * rate + 0.5).floor() as i64;
+                let k = (t * rate).floor() as i64; // the speed interval [k, k + 1] / rate the wheel is in
                 if Some(k) != self.edge_k[w] {
                     self.edge_k[w] = Some(k);
                     crossed = true;
@@ -594,7 +595,7 @@ impl WheelStream {
             (Some(a), None) | (None, Some(a)) => a,
             (Some(a), Some(b)) => a.max(b),
         };
-        let mut edges = self.edge_k.map(|k| k.map(|k| (k as f64 + 0.5) / rate));
+        let mut edges = self.edge_k.map(|k| k.map(|k| (k + 1) as f64 / rate));
         if let (Some(a), Some(b), Some(g)) = (n0, n1, self.grid_k) {
             if (a - b).abs() <= HOLD_LAG_S {
                 let lag = if a <= b { 0 } else { 1 };
