@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from .config import ConfigError, GatewayConfig, SerialPortConfig, load_gateway
-from .diagnostics import ProcessMetrics, RateMeter, json_safe, name_os_thread, setup_logging
+from .diagnostics import ProcessMetrics, RateMeter, dumps_payload, json_safe, name_os_thread, setup_logging
 from .timesync import ClockSync
 
 log = logging.getLogger("inertial_gateway.daemon")
@@ -682,8 +682,8 @@ class RecordingWriter(threading.Thread):
     def raw(self, channel: str, t_host: float, data: bytes) -> None:
         self._items.append(("raw", channel, t_host, data))
 
-    def output(self, key: str, t_host: float, payload: dict[str, Any]) -> None:
-        self._items.append(("output", key, t_host, payload))
+    def output_json(self, key: str, t_host: float, data: bytes) -> None:
+        self._items.append(("output", key, t_host, data))
 
     def _drain(self) -> None:
         items, self._items = self._items, []  # one atomic swap under the GIL; appends go to the new list
@@ -692,7 +692,7 @@ class RecordingWriter(threading.Thread):
         for kind, name, t_host, data in items:
             try:
                 if kind == "output":
-                    rec.output(name, t_host, data)
+                    rec.output_json(name, t_host, data)
                 elif name == TICK_CHANNEL:
                     rec.tick(t_host)
                 else:
@@ -766,11 +766,15 @@ class Daemon:
             for stage in stages:
                 outputs = stage(t_host, data)  # never raises: GatewayCore counts and logs its own failures
                 for key, payload in outputs:
+                    if key == "diagnostics":  # Zenoh's has the process part too (not recorded: not replayable)
+                        if rec is not None:
+                            rec.output_json(key, t_host, dumps_payload(payload))
+                        self.zout.put(key, {**payload, **self._process_diagnostics()})
+                        continue
+                    data = dumps_payload(payload)  # one encoding for the recording and Zenoh
                     if rec is not None:
-                        rec.output(key, t_host, payload)
-                    if key == "diagnostics":
-                        payload = {**payload, **self._process_diagnostics()}
-                    self.zout.put(key, payload)
+                        rec.output_json(key, t_host, data)
+                    self.zout.put_json(key, data, payload)
                 if outputs and not produced:
                     produced = True
                     # serial arrival -> first outputs published: the daemon's share of the end-to-end latency

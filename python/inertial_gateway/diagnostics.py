@@ -59,6 +59,16 @@ def json_safe(obj: Any) -> Any:
     return obj
 
 
+def dumps_payload(payload: dict[str, Any]) -> bytes:
+    """The one JSON serialisation of output payloads (compact UTF-8), for Zenoh and the recording alike. Payloads
+    are JSON-safe by contract; one that is not (NaN, numpy values) is passed through `json_safe` first."""
+    try:
+        text = json.dumps(payload, separators=(",", ":"), allow_nan=False)
+    except (TypeError, ValueError):
+        text = json.dumps(json_safe(payload), separators=(",", ":"), allow_nan=False)
+    return text.encode()
+
+
 def name_os_thread(name: str) -> None:
     """Give the calling thread ``name`` at the OS level (Linux: at most 15 bytes), so that ``top -H``, ``ps -L``
     and /proc/<pid>/task/*/comm tell the daemon's threads apart (Python 3.11 names only its own objects)."""

@@ -47,6 +47,7 @@ from pathlib import Path
 from typing import IO, Any, NamedTuple, Self
 
 from .config import GatewayConfig, VehicleConfig, load_gateway, load_vehicle, parse_gateway
+from .diagnostics import dumps_payload
 
 log = logging.getLogger("inertial_gateway.recording")
 
@@ -81,27 +82,6 @@ def _json_default(o: Any) -> Any:
     if isinstance(o, tuple | set):
         return list(o)
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
-def _json_safe(v: Any) -> Any:
-    if isinstance(v, float):
-        return v if math.isfinite(v) else None
-    if isinstance(v, dict):
-        return {k: _json_safe(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [_json_safe(x) for x in v]
-    return v
-
-
-def dumps_payload(payload: dict[str, Any]) -> bytes:
-    """Compact JSON of a payload; non-finite floats (which JSON cannot carry) become null."""
-    try:
-        text = json.dumps(payload, separators=(",", ":"), allow_nan=False, default=_json_default)
-    except ValueError:
-        text = json.dumps(
-            _json_safe(json.loads(json.dumps(payload, default=_json_default))), separators=(",", ":"), allow_nan=False
-        )
-    return text.encode("utf-8")
 
 
 def canonical(payload: Any) -> str:
@@ -288,7 +268,11 @@ class Recorder:
 
     def output(self, key: str, t_host: float, payload: dict[str, Any]) -> None:
         """Record a published payload of ``key`` (Zenoh key suffix)."""
-        data = dumps_payload(payload)
+        self.output_json(key, t_host, dumps_payload(payload))
+
+    def output_json(self, key: str, t_host: float, data: bytes) -> None:
+        """Record a payload of ``key`` already serialised by `dumps_payload` (the daemon encodes once for the
+        recording and Zenoh)."""
         with self._lock:
             if self._closed:
                 return

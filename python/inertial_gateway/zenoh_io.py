@@ -21,6 +21,7 @@ from typing import Any
 import zenoh
 
 from .config import ZenohConfig
+from .diagnostics import dumps_payload
 
 log = logging.getLogger("inertial_gateway.zenoh")
 
@@ -37,11 +38,6 @@ ALIVE_KEY = "alive"
 STATE_KEY = "state"
 
 _DEFAULTS = ZenohConfig()
-
-
-def dumps(payload: dict[str, Any]) -> str:
-    """The one JSON serialisation of payloads (compact, no NaN: payloads are made JSON-safe before)."""
-    return json.dumps(payload, separators=(",", ":"), allow_nan=False)
 
 
 def build_zenoh_config(zc: ZenohConfig) -> zenoh.Config:
@@ -116,7 +112,10 @@ class ZenohOutput:
 
     def put(self, suffix: str, payload: dict[str, Any]) -> None:
         """Publish one payload on ``<prefix>/<suffix>``; never raises (errors are counted and logged)."""
-        text = dumps(payload)
+        self.put_json(suffix, dumps_payload(payload), payload)
+
+    def put_json(self, suffix: str, text: bytes, payload: dict[str, Any]) -> None:
+        """Publish ``text``, the JSON of ``payload`` (kept as the key's latest for the state queryable)."""
         t0 = time.perf_counter()
         try:
             self._publisher(suffix).put(text)
@@ -146,7 +145,7 @@ class ZenohOutput:
         if wanted:
             names = {k.strip() for k in wanted.split(",")}
             latest = {k: v for k, v in latest.items() if k in names}
-        body = dumps({"prefix": self.prefix, "keys": latest})
+        body = dumps_payload({"prefix": self.prefix, "keys": latest})
         try:
             query.reply(f"{self.prefix}/{STATE_KEY}", body, encoding=zenoh.Encoding.APPLICATION_JSON)
         except zenoh.ZError as exc:
