@@ -665,7 +665,7 @@ class RecordingWriter(threading.Thread):
     both threads a GIL hand-off); the writer takes the whole list every `POLL_S`.
     """
 
-    POLL_S = 0.05
+    POLL_S = 0.25  # 4 wake-ups/s; ~130 items a batch (~1 ms of GIL): a wake-up costs more than an item here
 
     def __init__(self, path: Path, chunk_s: float, cfg: GatewayConfig) -> None:
         super().__init__(name="recorder", daemon=True)
