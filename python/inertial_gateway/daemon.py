@@ -753,8 +753,11 @@ class Daemon:
         self, channel: str, stages: tuple[Callable[[float, bytes], list[Output]], ...], t_host: float, data: bytes
     ) -> None:
         """Record the chunk, run the core's stages on it and publish each stage's outputs as soon as it is done
-        (recorded in the same order as ``GatewayCore.on_*`` returns them, so replay compares equal)."""
+        (recorded in the same order as ``GatewayCore.on_*`` returns them, so replay compares equal). The last
+        stage's outputs are published after the lock is released: the other port's chunk need not wait for
+        those puts (the speeds, stage 1 of a wheel chunk, still go out before the fusion's stage 2)."""
         rec = self.recorder
+        last = len(stages) - 1
         with self.lock:
             # two reader threads: keep the host times handed to the core (and recorded) non-decreasing; a chunk
             # that waited for the lock while the other port's was processed takes that one's time (< 2 ms later)
@@ -763,22 +766,30 @@ class Daemon:
             if rec is not None:
                 rec.raw(channel, t_host, data)
             produced = False
-            for stage in stages:
+            encoded: list[tuple[str, bytes, dict[str, Any]]] = []
+            for i, stage in enumerate(stages):
                 outputs = stage(t_host, data)  # never raises: GatewayCore counts and logs its own failures
+                encoded = []
                 for key, payload in outputs:
-                    if key == "diagnostics":  # Zenoh's has the process part too (not recorded: not replayable)
-                        if rec is not None:
-                            rec.output_json(key, t_host, dumps_payload(payload))
-                        self.zout.put(key, {**payload, **self._process_diagnostics()})
-                        continue
-                    data = dumps_payload(payload)  # one encoding for the recording and Zenoh
+                    text = dumps_payload(payload)  # one encoding for the recording and Zenoh
                     if rec is not None:
-                        rec.output_json(key, t_host, data)
-                    self.zout.put_json(key, data, payload)
-                if outputs and not produced:
-                    produced = True
-                    # serial arrival -> first outputs published: the daemon's share of the end-to-end latency
-                    self.data_path_s.append(time.time() - t_host)
+                        rec.output_json(key, t_host, text)
+                    if key == "diagnostics":  # Zenoh's has the process part too (not recorded: not replayable)
+                        payload = {**payload, **self._process_diagnostics()}  # (read under the lock)
+                        text = dumps_payload(payload)
+                    encoded.append((key, text, payload))
+                if i < last:
+                    produced = self._publish(t_host, encoded, produced)
+        self._publish(t_host, encoded, produced)
+
+    def _publish(self, t_host: float, encoded: list[tuple[str, bytes, dict[str, Any]]], produced: bool) -> bool:
+        """Put a stage's encoded outputs; the chunk's first outputs time the data path. True once produced."""
+        for key, text, payload in encoded:
+            self.zout.put_json(key, text, payload)
+        if encoded and not produced:
+            # serial arrival -> first outputs of the chunk published: the daemon's share of the end-to-end latency
+            self.data_path_s.append(time.time() - t_host)
+        return produced or bool(encoded)
 
     def _process_diagnostics(self) -> dict[str, Any]:
         """The non-pure part of diagnostics (never recorded): process, serial ports, Zenoh, recording."""

@@ -125,11 +125,11 @@ class ZenohOutput:
                 log.warning("zenoh put failed", extra={"key": suffix, "error": str(exc)})
             return
         dt = time.perf_counter() - t0
-        self.put_total_s += dt
-        self.put_max_s = max(self.put_max_s, dt)
-        self.puts += 1
-        self.bytes += len(text)
-        with self._lock:
+        with self._lock:  # the two serial threads publish concurrently
+            self.put_total_s += dt
+            self.put_max_s = max(self.put_max_s, dt)
+            self.puts += 1
+            self.bytes += len(text)
             self._latest[suffix] = payload
 
     def latest(self) -> dict[str, dict[str, Any]]:
