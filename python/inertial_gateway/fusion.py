@@ -90,6 +90,7 @@ import numpy as np
 import numpy.typing as npt
 from gtsam.symbol_shorthand import B, C, G, X
 
+from . import speedcore
 from .config import FusionConfig
 from .pipeline import OdometryBatch
 
@@ -314,29 +315,20 @@ def _apply(tf: tuple[float, float, float], x: F64, y: F64, yaw: F64) -> tuple[F6
 # ================================================================================================ noise models
 
 
-def _step_increments(x: F64, y: F64, yaw: F64) -> F64:
-    """Body-frame increments (dx, dy, dtheta) between successive DR poses (the same as ``Pose2.between``)."""
-    c, s = np.cos(yaw[:-1]), np.sin(yaw[:-1])
-    dxw, dyw = np.diff(x), np.diff(y)
-    return np.stack((c * dxw + s * dyw, -s * dxw + c * dyw, np.diff(yaw)), axis=1)
-
-
-def _step_variances(inc: F64, dt: F64, ref_abs: F64, cfg: FusionConfig, frac: float | None = None,
-                    yaw_rad_rtm: float | None = None) -> F64:
-    """Per-step variances of (dx, dy, dtheta).
+def _step_noise(t: F64, x: F64, y: F64, yaw: F64, cfg: FusionConfig, interval: npt.NDArray[np.int64] | None = None,
+                frac: float | None = None, yaw_rad_rtm: float | None = None) -> tuple[F64, F64]:
+    """Body-frame increments (dx, dy, dtheta) between successive DR poses (as ``Pose2.between``) and their
+    variances (`speedcore.step_noise`):
 
     - ``odom_noise_frac^2 |d_i| D``: they sum to ``(frac D)^2`` over an interval whose total |increment| is D
-      (10 % of the increment, paper);
+      (10 % of the increment, paper; ``interval``: the interval of each step, None: one);
     - ``floor^2 dt``: the random-walk floor (m/sqrt(s), rad/sqrt(s)) so that a still vehicle is not certain;
     - ``odom_noise_yaw_rad_rtm^2 |ds|`` on yaw: differential wheel noise and slip grow the yaw error with the
       distance driven (rad/sqrt(m)); 10 % of a yaw increment says nothing on a straight road.
     """
-    f = cfg.odom_noise_frac if frac is None else frac
-    floor2 = np.array([cfg.odom_noise_floor_m**2, cfg.odom_noise_floor_m**2, cfg.odom_noise_floor_rad**2])
-    var = f * f * np.abs(inc) * ref_abs[None, :] + np.maximum(dt, 0.0)[:, None] * floor2[None, :] + 1e-12
-    q = cfg.odom_noise_yaw_rad_rtm if yaw_rad_rtm is None else yaw_rad_rtm
-    var[:, 2] += q * q * np.hypot(inc[:, 0], inc[:, 1])
-    return var
+    return speedcore.step_noise(  # type: ignore[no-any-return]
+        t, x, y, yaw, interval, cfg.odom_noise_frac if frac is None else frac, cfg.odom_noise_floor_m,
+        cfg.odom_noise_floor_rad, cfg.odom_noise_yaw_rad_rtm if yaw_rad_rtm is None else yaw_rad_rtm)
 
 
 def _preintegrate(t: F64, x: F64, y: F64, yaw: F64, cfg: FusionConfig, frac: float | None = None,
@@ -346,23 +338,13 @@ def _preintegrate(t: F64, x: F64, y: F64, yaw: F64, cfg: FusionConfig, frac: flo
     The increment is ``Pose2.between`` of the end poses. With each step perturbed on the right,
     d_i = dbar_i Exp(e_i), the composite error is e = sum_i Ad(P_n^-1 P_i) e_i, so
     Sigma = sum_i Ad_i Sigma_i Ad_i^T (Pose2 adjoint [[R, (y, -x)], [0, 1]]).
+    The step variances are those of `_step_noise` (its docstring); computed by `speedcore.preintegrate` (one
+    call: this runs at every fix and every propagated pose).
     """
-    inc = _step_increments(x, y, yaw)
-    var = _step_variances(inc, np.diff(t), np.abs(inc).sum(axis=0), cfg, frac, yaw_rad_rtm)
-    cn, sn = math.cos(yaw[-1]), math.sin(yaw[-1])
-    ddx, ddy = x[1:] - x[-1], y[1:] - y[-1]
-    rx, ry = cn * ddx + sn * ddy, -sn * ddx + cn * ddy
-    rth = yaw[1:] - yaw[-1]
-    ca, sa = np.cos(rth), np.sin(rth)
-    n = len(rth)
-    adj = np.zeros((n, 3, 3))
-    adj[:, 0, 0], adj[:, 0, 1], adj[:, 0, 2] = ca, -sa, ry
-    adj[:, 1, 0], adj[:, 1, 1], adj[:, 1, 2] = sa, ca, -rx
-    adj[:, 2, 2] = 1.0
-    cov = np.einsum("nij,nj,nkj->ik", adj, var, adj)
-    p0 = gtsam.Pose2(float(x[0]), float(y[0]), float(yaw[0]))
-    p1 = gtsam.Pose2(float(x[-1]), float(y[-1]), float(yaw[-1]))
-    return p0.between(p1), 0.5 * (cov + cov.T)
+    (dx, dy, dth), cov = speedcore.preintegrate(
+        t, x, y, yaw, cfg.odom_noise_frac if frac is None else frac, cfg.odom_noise_floor_m, cfg.odom_noise_floor_rad,
+        cfg.odom_noise_yaw_rad_rtm if yaw_rad_rtm is None else yaw_rad_rtm)
+    return gtsam.Pose2(dx, dy, dth), cov
 
 
 def _gps_noise(cfg: FusionConfig, sigma_m: float) -> gtsam.noiseModel.Base:
@@ -1508,13 +1490,8 @@ def fuse_batch(odom: Any, gps_t: Any, gps_east_m: Any, gps_north_m: Any, gps_hdo
     node_of_rec = np.empty(len(states), dtype=np.int64)
     node_of_rec[rec_idx[is_rec]] = np.flatnonzero(is_rec)
     # --- per-step variances: each fix interval's variance split over its steps (see module docstring)
-    inc = _step_increments(x_all, y_all, yaw_all)
     group = np.cumsum(is_rec)[:-1]  # steps after the g-th record belong to interval g
-    absinc = np.abs(inc)
-    ref = np.zeros((int(group.max()) + 1 if len(group) else 1, 3))
-    np.add.at(ref, group, absinc)
-    var = _step_variances(inc, np.diff(t_all), np.zeros(3), cfg)
-    var += cfg.odom_noise_frac**2 * absinc * ref[group]
+    _, var = _step_noise(t_all, x_all, y_all, yaw_all, cfg, group)
     # --- initial values: from the preceding (or, before the first, the following) fix state's estimate
     anchor = np.maximum.accumulate(np.where(is_rec, np.arange(n), -1))
     first_rec = int(np.flatnonzero(is_rec)[0])

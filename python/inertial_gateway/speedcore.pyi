@@ -245,6 +245,36 @@ class RlsRate:
 def axle_rate(gyro_rad_s: npt.ArrayLike, axle_axis: str) -> F64:
     """The signed axle-axis component of (N, 3) samples; ``axle_axis`` is one of +x -x +y -y +z -z."""
 
+def preintegrate(
+    t: npt.ArrayLike,
+    x: npt.ArrayLike,
+    y: npt.ArrayLike,
+    yaw: npt.ArrayLike,
+    frac: float,
+    floor_m: float,
+    floor_rad: float,
+    yaw_rad_rtm: float,
+) -> tuple[tuple[float, float, float], F64]:
+    """Dead-reckoning poses of one interval (yaw continuous) pre-integrated into the relative pose of its end
+    points (dx, dy, dtheta wrapped to [-pi, pi)) and its 3x3 covariance (the fusion's odometry noise: ``frac`` of
+    each step component, random-walk floors in m/sqrt(s) and rad/sqrt(s), yaw noise in rad/sqrt(m)); fewer than
+    two poses: the identity with zero covariance."""
+
+def step_noise(
+    t: npt.ArrayLike,
+    x: npt.ArrayLike,
+    y: npt.ArrayLike,
+    yaw: npt.ArrayLike,
+    interval: npt.ArrayLike | None,
+    frac: float,
+    floor_m: float,
+    floor_rad: float,
+    yaw_rad_rtm: float,
+) -> tuple[F64, F64]:
+    """The body-frame increments (dx, dy, dtheta) between successive dead-reckoning poses, shape (N-1, 3), and
+    their variances under the noise model of `preintegrate`, whose fraction is taken of each interval's total
+    (``interval``: the interval of each step, non-negative integers; None: one interval)."""
+
 class DeadReckoning:
     """Differential dead reckoning, paper eq. 16 (midpoint heading); yaw kept wrapped to (-pi, pi]."""
 

@@ -411,3 +411,44 @@ def test_real_drive_bias_init_and_wheel_speeds(real_drive: Path) -> None:
         rls = sc.RlsRate(1 - 1 / (0.1 * fs), bias)  # 0.1 s memory
         w_rls, _ = rls.process(z)
         assert np.sqrt(np.mean((w_rls * radius_m - v_true) ** 2)) < 0.08
+
+
+def test_preintegrate_is_the_composition_of_the_steps_with_their_noise() -> None:
+    """speedcore.preintegrate / step_noise (the fusion's odometry between-factor): the increment is the relative
+    pose of the end points (GTSAM's Pose2.between) and the covariance sum_i Ad_i S_i Ad_i^T of the per-step
+    variances (numpy reference written from the noise model in preintegration.rs)."""
+    import gtsam
+
+    rng = np.random.default_rng(7)
+    n = 40
+    t = np.cumsum(rng.uniform(0.005, 0.015, n))
+    yaw = np.cumsum(rng.normal(0.0, 0.05, n)) + 3.0  # continuous, through the +-pi wrap
+    ds = rng.uniform(-0.02, 0.2, n)
+    x, y = 500_000.0 + np.cumsum(ds * np.cos(yaw)), np.cumsum(ds * np.sin(yaw))
+    frac, floor_m, floor_rad, q = 0.1, 0.01, 0.001, 0.01
+    (dx, dy, dth), cov = sc.preintegrate(t, x, y, yaw, frac, floor_m, floor_rad, q)
+    ref = gtsam.Pose2(x[0], y[0], yaw[0]).between(gtsam.Pose2(x[-1], y[-1], yaw[-1]))
+    assert abs(dx - ref.x()) < 1e-9 and abs(dy - ref.y()) < 1e-9 and abs(dth - ref.theta()) < 1e-12
+    c, s = np.cos(yaw[:-1]), np.sin(yaw[:-1])
+    inc = np.stack((c * np.diff(x) + s * np.diff(y), -s * np.diff(x) + c * np.diff(y), np.diff(yaw)), 1)
+    var = frac**2 * np.abs(inc) * np.abs(inc).sum(0) + np.diff(t)[:, None] * np.array([floor_m**2] * 2 + [floor_rad**2])
+    var += 1e-12
+    var[:, 2] += q * q * np.hypot(inc[:, 0], inc[:, 1])
+    inc2, var2 = sc.step_noise(t, x, y, yaw, None, frac, floor_m, floor_rad, q)
+    np.testing.assert_allclose(inc2, inc, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(var2, var, rtol=1e-12)
+    ce, se = math.cos(yaw[-1]), math.sin(yaw[-1])
+    ref_cov = np.zeros((3, 3))
+    for i in range(n - 1):
+        ddx, ddy, rth = x[i + 1] - x[-1], y[i + 1] - y[-1], yaw[i + 1] - yaw[-1]
+        rx, ry = ce * ddx + se * ddy, -se * ddx + ce * ddy
+        adj = np.array([[math.cos(rth), -math.sin(rth), ry], [math.sin(rth), math.cos(rth), -rx], [0.0, 0.0, 1.0]])
+        ref_cov += adj @ np.diag(var[i]) @ adj.T
+    np.testing.assert_allclose(cov, ref_cov, rtol=1e-10)
+    # per-interval fraction: the second half's steps as their own interval
+    group = (np.arange(n - 1) >= 20).astype(np.int64)
+    _, var3 = sc.step_noise(t, x, y, yaw, group, frac, 0.0, 0.0, 0.0)
+    tot = np.stack([np.abs(inc[group == g]).sum(0) for g in (0, 1)])[group]
+    np.testing.assert_allclose(var3, frac**2 * np.abs(inc) * tot + 1e-12, rtol=1e-12)
+    with pytest.raises(sc.ParameterError):
+        sc.step_noise(t, x, y, yaw, -group, frac, 0.0, 0.0, 0.0)

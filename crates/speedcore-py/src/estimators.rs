@@ -14,6 +14,7 @@ use speedcore::bias_init::BiasInit;
 use speedcore::kalman_rate::{self, KalmanRate};
 use speedcore::noise::GyroNoise;
 use speedcore::odometry::{self, AxleAxis, DeadReckoning};
+use speedcore::preintegration::{self, StepNoise};
 use speedcore::rls_rate::RlsRate;
 
 use crate::errors::{to_py, ParameterError};
@@ -30,6 +31,7 @@ type Arr2<'py> = PyArrayLike2<'py, f64, AllowTypeChange>;
 type Col<'py> = Bound<'py, PyArray1<f64>>;
 type Cols2<'py> = (Col<'py>, Col<'py>);
 type Cols3<'py> = (Col<'py>, Col<'py>, Col<'py>);
+type Mat<'py> = Bound<'py, PyArray2<f64>>;
 
 /// The array's data as a slice: borrowed when contiguous, else copied.
 fn slice1<'a>(a: &'a Arr1<'_>) -> Cow<'a, [f64]> {
@@ -501,6 +503,88 @@ impl PyDeadReckoning {
     }
 }
 
+/// speedcore::preintegration::preintegrate: ((dx, dy, dtheta), 3x3 covariance).
+#[pyfunction]
+#[pyo3(signature = (t, x, y, yaw, frac, floor_m, floor_rad, yaw_rad_rtm))]
+#[allow(clippy::too_many_arguments)]
+fn preintegrate<'py>(
+    py: Python<'py>,
+    t: Arr1<'py>,
+    x: Arr1<'py>,
+    y: Arr1<'py>,
+    yaw: Arr1<'py>,
+    frac: f64,
+    floor_m: f64,
+    floor_rad: f64,
+    yaw_rad_rtm: f64,
+) -> PyResult<((f64, f64, f64), Mat<'py>)> {
+    let noise = StepNoise {
+        frac,
+        floor_m,
+        floor_rad,
+        yaw_rad_rtm,
+    };
+    let inc =
+        preintegration::preintegrate(&slice1(&t), &slice1(&x), &slice1(&y), &slice1(&yaw), &noise)
+            .map_err(to_py)?;
+    let cov = Array2::from_shape_fn((3, 3), |(r, c)| inc.cov[r][c]);
+    Ok((
+        (inc.dx_m, inc.dy_m, inc.dtheta_rad),
+        PyArray2::from_owned_array(py, cov),
+    ))
+}
+
+/// speedcore::preintegration::step_noise: (increments (N-1, 3), variances (N-1, 3)).
+#[pyfunction]
+#[pyo3(signature = (t, x, y, yaw, interval, frac, floor_m, floor_rad, yaw_rad_rtm))]
+#[allow(clippy::too_many_arguments)]
+fn step_noise<'py>(
+    py: Python<'py>,
+    t: Arr1<'py>,
+    x: Arr1<'py>,
+    y: Arr1<'py>,
+    yaw: Arr1<'py>,
+    interval: Option<PyArrayLike1<'py, i64, AllowTypeChange>>,
+    frac: f64,
+    floor_m: f64,
+    floor_rad: f64,
+    yaw_rad_rtm: f64,
+) -> PyResult<(Mat<'py>, Mat<'py>)> {
+    let noise = StepNoise {
+        frac,
+        floor_m,
+        floor_rad,
+        yaw_rad_rtm,
+    };
+    let groups = match &interval {
+        None => None,
+        Some(g) => Some(
+            g.as_array()
+                .iter()
+                .map(|&v| {
+                    usize::try_from(v).map_err(|_| {
+                        ParameterError::new_err(format!("interval: negative value {v}"))
+                    })
+                })
+                .collect::<PyResult<Vec<usize>>>()?,
+        ),
+    };
+    let (inc, var) = preintegration::step_noise(
+        &slice1(&t),
+        &slice1(&x),
+        &slice1(&y),
+        &slice1(&yaw),
+        groups.as_deref(),
+        &noise,
+    )
+    .map_err(to_py)?;
+    let rows = |v: Vec<[f64; 3]>| Array2::from_shape_fn((v.len(), 3), |(r, c)| v[r][c]);
+    Ok((
+        PyArray2::from_owned_array(py, rows(inc)),
+        PyArray2::from_owned_array(py, rows(var)),
+    ))
+}
+
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyGyroNoise>()?;
     m.add_class::<PyBiasInit>()?;
@@ -508,5 +592,7 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyRlsRate>()?;
     m.add_class::<PyDeadReckoning>()?;
     m.add_function(wrap_pyfunction!(axle_rate, m)?)?;
+    m.add_function(wrap_pyfunction!(preintegrate, m)?)?;
+    m.add_function(wrap_pyfunction!(step_noise, m)?)?;
     Ok(())
 }
