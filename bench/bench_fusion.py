@@ -41,6 +41,14 @@ sys.path.insert(0, str(ROOT / "python"))
 
 CHECKPOINTS = (100, 1_000, 10_000, 20_000, 50_000)
 TRACK_M = 1.45
+# --profile: the FusionConfig overrides benchmarked. "long-drive" is the profile for a calibrated vehicle on long
+# drives (config/gateway.example.toml, tests/python/test_fusion.py LONG_DRIVE): one Vector8 state per fix (pose,
+# GPS wander, yaw drifts, compass offset) instead of a Pose2 and a compass offset variable per heading node.
+PROFILES: dict[str, dict[str, Any]] = {
+    "default": {},
+    "long-drive": {"odom_noise_frac": 0.02, "online_odom_noise_frac": 0.02, "odom_noise_yaw_rad_rtm": 0.001,
+                   "gps_wander_state": True},
+}
 
 
 def make_drive(n_fixes: int, seed: int = 1) -> dict[str, Any]:
@@ -99,7 +107,7 @@ def _gn_timed(graph: Any, values: Any) -> tuple[float, int]:
     return time.perf_counter() - t0, iters
 
 
-def worker(kind: str, max_fixes: int, batch_max: int) -> None:
+def worker(kind: str, max_fixes: int, batch_max: int, profile: str = "default") -> None:
     """Run one kind over the drive; print one JSON line per checkpoint."""
     import gtsam
 
@@ -122,7 +130,7 @@ def worker(kind: str, max_fixes: int, batch_max: int) -> None:
     drv = make_drive(max_fixes)
     od = drv["odom"]
     proc = psutil.Process()
-    cfg = FusionConfig(lag_s=30.0)
+    cfg = FusionConfig(lag_s=30.0, **PROFILES[profile])
     if kind == "batch":
         f: Any = Collecting(cfg, TRACK_M)
     else:
@@ -175,10 +183,12 @@ def main() -> int:
     ap.add_argument("--isam2-max", type=int, default=10_000,
                     help="plain iSAM2 is run up to this many fixes (it grows: 50,000 take ~12 min here)")
     ap.add_argument("--batch-max", type=int, default=50_000, help="largest graph re-solved in batch")
+    ap.add_argument("--profile", choices=tuple(PROFILES), default="default",
+                    help="fusion settings: the defaults, or the long-drive profile (GPS wander state)")
     ap.add_argument("--worker", choices=("fixed_lag", "isam2", "batch"))
     args, _ = ap.parse_known_args()
     if args.worker:
-        worker(args.worker, args.max_fixes, args.batch_max)
+        worker(args.worker, args.max_fixes, args.batch_max, args.profile)
         return 0
     rows: dict[str, dict[int, dict[str, Any]]] = {}
     for kind in ("fixed_lag", "isam2", "batch"):
@@ -188,13 +198,14 @@ def main() -> int:
         t0 = time.perf_counter()
         env = dict(os.environ, PYTHONPATH=str(ROOT / "python"))
         res = subprocess.run([sys.executable, __file__, "--worker", kind, "--max-fixes", str(n),
-                              "--batch-max", str(args.batch_max)], capture_output=True, text=True, env=env,
+                              "--batch-max", str(args.batch_max), "--profile", args.profile], capture_output=True, text=True, env=env,
                              check=False)
         if res.returncode != 0:
             print(res.stdout, res.stderr)
             return 1
         rows[kind] = {r["fixes"]: r for r in map(json.loads, res.stdout.split("\n")[:-1])}
         print(f"({kind}: {n} fixes in {time.perf_counter() - t0:.0f} s)", flush=True)
+    print(f"\nProfile: {args.profile} {PROFILES[args.profile]}")
     print("\nTime per online update (add_gps: pre-integration, gating, smoother update, estimate and covariance of the "
           "new state), ms,\nover the last 10 % of fixes before each size; RSS growth of the process since the first "
           "fix, MB. Batch: one\nGauss-Newton solve of the whole GPS-rate graph (same factors), s.")

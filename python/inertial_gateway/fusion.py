@@ -15,8 +15,9 @@ The graph (eq. 15: the MAP estimate maximises the product of the factors):
   ``N(0, gps_wander_m^2)`` on the first; the white part of the fix error is then ``sqrt(sigma^2 -
   gps_wander_m^2)``. Batch graphs: a `gtsam.CustomFactor` ``t(X(k)) + G(k) - z`` (Jacobians ``[R 0]`` and ``I``)
   and the G chain beside the X chain. Online, the wander rides on the pose instead: each state is one
-  ``gtsam.Vector7`` (x, y, theta, g_east, g_north, c_d, c_t) so the graph stays one chain (a G chain beside the X
-  chain made iSAM2 re-eliminate much of the window: p99 20 ms instead of 2), with two more odometry states: the
+  ``gtsam.Vector8`` (x, y, theta, g_east, g_north, c_d, c_t, b) so the graph stays one chain (a G chain beside the
+  X chain made iSAM2 re-eliminate much of the window: p99 20 ms instead of 2), with the compass offset ``b`` (see
+  Compass) and two more odometry states: the
   yaw drift of eq. 16 per metre driven ``c_d`` (an uncalibrated difference of the wheel radii: 1 % turns a car
   by 0.4 deg/m) and per second ``c_t`` (a difference of the rim gyros' biases after their standstill
   initialisation), random walks with priors ``yaw_drift_*`` / ``gyro_drift_*``; the increment's yaw is
@@ -29,8 +30,13 @@ The graph (eq. 15: the MAP estimate maximises the product of the factors):
   per ``heading_dt_s``; the compass samples since the previous node are averaged after removing the DR yaw change,
   with wrapping), random-walking between nodes. The wheels carry the short term, the slowly varying offset
   absorbs the compass's wander, and GPS motion makes the offset observable. Batch graphs chain the offsets with
-  BetweenFactorRot2; online, each new offset gets a prior from the previous one's estimate and marginal (the chain
-  marginalised as it goes), because a chain across updates makes iSAM2 re-eliminate the whole window.
+  BetweenFactorRot2. Online with the wander state, the offset is the last component of each merged state: its
+  random walk is in the odometry factor and the compass factor is on one state, so the chain is the graph's one
+  chain. Online without it (Pose2 states), each new offset gets a prior from the previous one's estimate and
+  marginal (the chain marginalised as it goes), because a chain of B variables across updates makes iSAM2
+  re-eliminate the whole window; that counts the GPS yaw information again as compass information (the offset's
+  marginal holds it while that offset stays tied to its pose) and makes the yaw sticky: with the wander state
+  it cost the online smoother 0.47 instead of 0.39 x raw GPS and 9.7 instead of 6.4 m max on husky-loop-3.
 - Calibration (`calibrate`): a `gtsam.Vector3` ``C = (k_left, k_right, b)`` (radius scales, track width) in the
   GPS-rate graph, each odometry factor a CustomFactor whose measured increment is the eq. 16 re-integration of
   the wheel distances linearised in ``C``; started from a linear estimate from GPS course and displacement.
@@ -42,8 +48,9 @@ Noise (the same model in every mode):
   paper's 10 % with the GPS error taken as white, right for an uncalibrated vehicle and short drives; a calibrated
   vehicle on long drives does better with 2 % and ``gps_wander_state`` (the rim-gyro odometry is good to ~0.1 %
   over 30 s once its yaw drift is a state; with 10 % the fused track follows the GPS wander: 0.55-0.62 x raw on
-  the simulator's 20-min drives, 0.14-0.55 with the long-drive profile; on the real 2-min WID drive, radius 2.7 %
-  off, the long-drive profile gives 0.66 x raw online instead of 0.43); plus, in
+  the simulator's 20-min drives, 0.14-0.54 with the long-drive profile; on the real 2-min WID drive, radius 2.7 %
+  off, the long-drive profile gives 0.37 / 0.48 x raw online smoothed / real time against 0.43 / 0.58 with
+  the defaults, and 0.46 in paper mode against 0.40); plus, in
   quadrature, a random-walk floor so that a still vehicle is not infinitely certain: ``odom_noise_floor_m`` in m/sqrt(s) on x and y, ``odom_noise_floor_rad`` in rad/sqrt(s) on yaw; plus a yaw
   random walk with distance, ``odom_noise_yaw_rad_rtm`` rad/sqrt(m) (10 % of a yaw increment says nothing on a
   straight road, where a 1 % radius difference turns DR by 0.4 deg/m). Paper mode splits each fix interval's
@@ -55,11 +62,13 @@ Noise (the same model in every mode):
   state is still added); batch, re-gated on the residuals of a first robust solve.
 - Compass: ``heading_sigma_deg`` per heading node, Huber-robust; offset random walk ``heading_offset_rw_deg_rthz``.
 
-Accuracy on the simulator's long drives (tests/python/test_fusion.py: car x5, 7.6 km, and the Husky loop x8,
-2 km, 22-23 min each, seeds 1-3; GPS 1.5 m white + 3 m / 60 s wander per axis + 15-50 m outliers): the paper
-batch graph 0.24-0.34 x raw GPS RMSE, max error 2.4-4.5 m (the oracle, perfect odometry fitted to the fixes:
-0.10-0.25); the online fixed-lag smoother 0.45-0.55 and real time 0.53-0.65, most of their excess in the first
-minutes (the yaw from the first 100 m of wandering fixes); batch and online then differ by 1.5-2.5 m RMSE.
+Accuracy on the simulator's long drives with the long-drive profile (tests/python/test_fusion.py: car x5, 7.6
+km, and the Husky loop x8, 2 km, 22-23 min each, seeds 1-4; GPS 1.5 m white + 3 m / 60 s wander per axis + 15-50 m
+outliers): the paper batch graph 0.14-0.48 x raw GPS RMSE, max error 1.8-7.0 m (the oracle, perfect odometry
+fitted to the fixes: 0.10-0.25); the online fixed-lag smoother 0.28-0.54 (0.5 missed on car-2 only: the whole
+drive smoothed in the online graph gives 0.50 there), max 4.3-8.0 m, and real time 0.31-0.59, max 5.3-11 m,
+much of their excess in the first minutes (the yaw from the first 100 m of wandering fixes); batch and online
+differ by 1.0-1.7 m RMSE (a 60 s lag: 0.8-1.5 m at twice the update time; no lag, the whole drive: 0.6-0.7 m).
 
 Online (`OnlineFusion`): GTSAM's `IncrementalFixedLagSmoother` (iSAM2 with marginalisation), lag ``lag_s`` (30 s):
 variables older than the lag are marginalised, so cost and memory per update stay bounded over a drive of any
@@ -441,26 +450,29 @@ def _add_to_tangent(theta: float) -> F64:
     return np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-# merged online state: x, y, theta, g_east, g_north, yaw drift per metre (rad/m), yaw drift per second (rad/s)
+# merged online state (`_MERGED_DIM`): x, y, theta, g_east, g_north, yaw drift per metre (rad/m), yaw drift per
+# second (rad/s), compass offset (rad)
+_MERGED_DIM = 8
 
 
 def _merged_between_factor(cfg: FusionConfig, ka: int, kb: int, inc: gtsam.Pose2, inc_cov: F64,
                            dt: float, dist_m: float) -> gtsam.CustomFactor:
-    """Online odometry on merged states (a Vector7 per fix: x, y, theta, the GPS wander g_east, g_north and the
-    odometry's yaw drift c_d per metre driven and c_t per second; everything rides on the pose, so the online
-    graph stays one chain). The increment's yaw is corrected by the drift, inc_c = inc * (0, 0, -c_d D - c_t dt)
-    (D the signed distance of the interval): an uncalibrated difference of the wheel radii turns eq. 16's yaw
-    in proportion to the distance, a difference of the gyro biases in proportion to time. Error =
-    (Log(inc_c^-1 (P_a^-1 P_b)), g_b - phi g_a, c_b - c_a), covariance blockdiag(inc_cov, var(w) I
-    (`_gm_factor`), random walks of the drifts)."""
+    """Online odometry on merged states (a Vector8 per fix: x, y, theta, the GPS wander g_east, g_north, the
+    odometry's yaw drift c_d per metre driven and c_t per second, and the compass offset b; everything rides on
+    the pose, so the online graph stays one chain). The increment's yaw is corrected by the drift,
+    inc_c = inc * (0, 0, -c_d D - c_t dt) (D the signed distance of the interval): an uncalibrated difference of
+    the wheel radii turns eq. 16's yaw in proportion to the distance, a difference of the gyro biases in
+    proportion to time. Error = (Log(inc_c^-1 (P_a^-1 P_b)), g_b - phi g_a, c_b - c_a, b_b - b_a), covariance
+    blockdiag(inc_cov, var(w) I (`_gm_factor`), random walks of the drifts and of the compass offset)."""
     phi = _gm_phi(cfg, dt)
     var_w = cfg.gps_wander_m**2 * max(1.0 - phi * phi, 1e-9)
-    cov = np.zeros((7, 7))
+    cov = np.zeros((_MERGED_DIM, _MERGED_DIM))
     cov[:3, :3] = inc_cov
     cov[3, 3] = cov[4, 4] = var_w
     # (floors: standing still, the drifts are not observable, and a near-exact constraint ill-conditions iSAM2)
     cov[5, 5] = cfg.yaw_drift_rw_rad_m_rtm**2 * (abs(dist_m) + 1.0) + 1e-10
     cov[6, 6] = cfg.gyro_drift_rw_rad_s_rts**2 * (max(dt, 0.0) + 0.1) + 1e-10
+    cov[7, 7] = math.radians(cfg.heading_offset_rw_deg_rthz) ** 2 * max(dt, 1e-3)  # as `_offset_rw_noise`
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians: list[F64] | None) -> F64:
         keys = this.keys()
@@ -468,7 +480,7 @@ def _merged_between_factor(cfg: FusionConfig, ka: int, kb: int, inc: gtsam.Pose2
         pa = gtsam.Pose2(float(va[0]), float(va[1]), float(va[2]))
         pb = gtsam.Pose2(float(vb[0]), float(vb[1]), float(vb[2]))
         inc_c = gtsam.Pose2(inc.x(), inc.y(), inc.theta() - float(va[5]) * dist_m - float(va[6]) * dt)
-        rest = np.array([vb[3] - phi * va[3], vb[4] - phi * va[4], vb[5] - va[5], vb[6] - va[6]])
+        rest = np.array([vb[3] - phi * va[3], vb[4] - phi * va[4], vb[5] - va[5], vb[6] - va[6], vb[7] - va[7]])
         if jacobians is None:
             return np.concatenate((gtsam.Pose2.Logmap(inc_c.between(pa.between(pb))), rest))
         h1 = np.zeros((3, 3), order="F")
@@ -481,15 +493,15 @@ def _merged_between_factor(cfg: FusionConfig, ka: int, kb: int, inc: gtsam.Pose2
         e3 = np.asarray(gtsam.Pose2.Logmap(e_pose, hl))
         lh = hl @ hh
         lm = (hl @ hm)[:, 2]  # d error / d (yaw of inc_c)
-        ja = np.zeros((7, 7))
-        jb = np.zeros((7, 7))
+        ja = np.zeros((_MERGED_DIM, _MERGED_DIM))
+        jb = np.zeros((_MERGED_DIM, _MERGED_DIM))
         ja[:3, :3] = lh @ h1 @ _add_to_tangent(float(va[2]))
         jb[:3, :3] = lh @ h2 @ _add_to_tangent(float(vb[2]))
         ja[:3, 5] = -dist_m * lm
         ja[:3, 6] = -dt * lm
         ja[3, 3] = ja[4, 4] = -phi
-        ja[5, 5] = ja[6, 6] = -1.0
-        jb[3, 3] = jb[4, 4] = jb[5, 5] = jb[6, 6] = 1.0
+        ja[5, 5] = ja[6, 6] = ja[7, 7] = -1.0
+        jb[3, 3] = jb[4, 4] = jb[5, 5] = jb[6, 6] = jb[7, 7] = 1.0
         jacobians[0] = ja
         jacobians[1] = jb
         return np.concatenate((e3, rest))
@@ -507,8 +519,10 @@ def _interval_distance(a: _State, b: _State) -> float:
     return 0.5 * float((b.dr[3] - a.dr[3]) + (b.dr[4] - a.dr[4]))
 
 
-_H_MERGED_GPS = np.array([[1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 0.0]])
-_H_MERGED_THETA = np.array([[0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]])
+_H_MERGED_GPS = np.zeros((2, _MERGED_DIM))
+_H_MERGED_GPS[0, 0] = _H_MERGED_GPS[0, 3] = _H_MERGED_GPS[1, 1] = _H_MERGED_GPS[1, 4] = 1.0
+_H_MERGED_HEADING = np.zeros((1, _MERGED_DIM))
+_H_MERGED_HEADING[0, 2] = _H_MERGED_HEADING[0, 7] = 1.0
 
 
 def _merged_gps_factor(cfg: FusionConfig, key: int, st: Any) -> gtsam.CustomFactor:
@@ -524,18 +538,19 @@ def _merged_gps_factor(cfg: FusionConfig, key: int, st: Any) -> gtsam.CustomFact
     return gtsam.CustomFactor(_gps_noise(cfg, _white_sigma(cfg, st.gps_sigma)), [key], error)
 
 
-def _merged_heading_error(z: float) -> Callable[[gtsam.CustomFactor, gtsam.Values, list[F64] | None], F64]:
-    """`_heading_error` on a merged state."""
+def _merged_heading_factor(cfg: FusionConfig, key: int, z: float) -> gtsam.CustomFactor:
+    """`_heading_error` on a merged state, whose compass offset is its last component: error wrap(theta + b - z).
+    A factor on one state: the offset's random walk is in `_merged_between_factor`, so the graph stays a chain
+    and nothing is counted twice (the old online form gave each new offset a prior from the previous offset's
+    marginal while that one stayed tied to its pose: GPS yaw information came back as compass information)."""
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians: list[F64] | None) -> F64:
-        keys = this.keys()
-        d = float(values.atVector(keys[0])[2]) + values.atRot2(keys[1]).theta() - z
+        v = values.atVector(this.keys()[0])
         if jacobians is not None:
-            jacobians[0] = _H_MERGED_THETA
-            jacobians[1] = _H_ONE
-        return np.array([_wrapf(d)])
+            jacobians[0] = _H_MERGED_HEADING
+        return np.array([_wrapf(float(v[2]) + float(v[7]) - z)])
 
-    return error
+    return gtsam.CustomFactor(_heading_noise(cfg), [key], error)
 
 
 def _heading_error(z: float) -> Callable[[gtsam.CustomFactor, gtsam.Values, list[F64] | None], F64]:
@@ -645,6 +660,11 @@ def _increment(st: _State) -> tuple[gtsam.Pose2, F64]:
     return st.inc, st.inc_cov
 
 
+def _heading_of(st: _State) -> float:
+    assert st.heading is not None
+    return st.heading
+
+
 def _node(st: _State) -> int:
     assert st.node is not None
     return st.node
@@ -708,7 +728,7 @@ class OnlineFusion:
         self.backend = backend
         self.keep_history = keep_history
         self._odom_frac = odom_noise_frac if odom_noise_frac is not None else cfg.online_odom_noise_frac
-        # with the GPS wander state, each online state is a Vector5 (x, y, theta, g_east, g_north): one chain
+        # with the GPS wander state, each online state is a Vector8 (`_MERGED_DIM`): one chain
         self._merged = _bias_on(cfg)
         self._drift = np.zeros(2)  # latest yaw drift estimate (rad/m, rad/s) of the merged state
         self.history: list[_State] = []
@@ -730,6 +750,8 @@ class OnlineFusion:
         self._cov: F64 | None = None  # its body-frame covariance
         self._est_state: _State | None = None
         self._offset: float | None = None  # latest compass offset estimate (rad)
+        self._offset_state = 0.0  # merged: the offset component of the newest state (not wrapped)
+        self._heading_seen = False  # merged: a compass factor is in the graph (the offset is observable)
         self._bias = np.zeros(2)  # latest GPS wander estimate (m, local east/north)
         self._prov: tuple[F64, float] | None = None  # provisional filter: position, variance
         self._last_accept_t: float | None = None
@@ -958,11 +980,11 @@ class OnlineFusion:
         # compass offset. With the default 0.1 on every component, positions moving by 0.1 m re-eliminate the
         # whole window every relinearisation step (p99 x3).
         thresholds = gtsam.ISAM2ThresholdMap()
-        # Merged states (x, y, theta, wander): relinearise on theta only. Positions and the wander enter every
+        # Merged states (x, y, theta, wander, drifts, compass offset): relinearise on theta and the offset. Positions and the wander enter every
         # factor linearly given theta; with the wander state, old positions move by metres as the wander estimate
         # is revised, and a 1 m threshold then re-linearises (Python factors) and re-eliminates the whole window
         # (p99 20 ms instead of 2 ms).
-        thresholds.insert(("x", np.array([100.0, 100.0, 0.05, 100.0, 100.0, 1.0, 1.0] if self._merged
+        thresholds.insert(("x", np.array([100.0, 100.0, 0.05, 100.0, 100.0, 1.0, 1.0, 0.05] if self._merged
                                          else [1.0, 1.0, 0.05])))
         thresholds.insert(("b", np.array([0.05])))
         thresholds.insert(("g", np.array([10.0, 10.0])))  # the GPS wander enters linearly
@@ -989,19 +1011,23 @@ class OnlineFusion:
         stamps: dict[int, float] = {}
         states = list(self._states)
         first = states[0]
-        offsets = []
         bias = _bias_on(cfg)
+        merged = self._merged
+        for st in states:
+            x, y, yaw = st.dr[0], st.dr[1], st.dr[2]
+            st.est = np.array([c * x - s * y + tr[0], s * x + c * y + tr[1], yaw + theta])
+            st.prov = False
+        nodes = [st for st in states if st.heading is not None and st.node is not None]
+        offsets = np.array([_wrapf(_heading_of(st) - _est(st)[2]) for st in nodes])
+        b0 = _circmean(offsets) if len(nodes) else 0.0
+        self._heading_seen = bool(nodes)
         prev_g: _State | None = None
         prev_t = first.t
         prev_st = first
         for st in states:
-            x, y, yaw = st.dr[0], st.dr[1], st.dr[2]
-            est = np.array([c * x - s * y + tr[0], s * x + c * y + tr[1], yaw + theta])
-            st.est = est
-            st.prov = False
-            merged = self._merged
+            est = _est(st)
             if merged:
-                values.insert(X(st.k), np.concatenate((est, np.zeros(4))))
+                values.insert(X(st.k), np.concatenate((est, np.zeros(4), [b0])))
             else:
                 values.insert(X(st.k), gtsam.Pose2(*est))
             stamps[X(st.k)] = st.t
@@ -1015,11 +1041,14 @@ class OnlineFusion:
             if st is first:
                 sig = np.array([2.0 * cfg.gps_sigma_m, 2.0 * cfg.gps_sigma_m, max(3.0 * sigma_rot, 0.05)])
                 if merged:
-                    graph.add(gtsam.PriorFactorVector(X(st.k), np.concatenate((est, np.zeros(4))),
+                    # the compass offset: weak around the buffer's mean (the buffer's compass factors follow),
+                    # or unknown without a compass so far
+                    graph.add(gtsam.PriorFactorVector(X(st.k), np.concatenate((est, np.zeros(4), [b0])),
                                                       gtsam.noiseModel.Diagonal.Sigmas(np.concatenate(
                                                           (sig, [cfg.gps_wander_m, cfg.gps_wander_m,
                                                                  cfg.yaw_drift_prior_rad_m,
-                                                                 cfg.gyro_drift_prior_rad_s])))))
+                                                                 cfg.gyro_drift_prior_rad_s,
+                                                                 0.5 if nodes else math.pi])))))
                 else:
                     graph.add(gtsam.PriorFactorPose2(X(st.k), gtsam.Pose2(*est),
                                                      gtsam.noiseModel.Diagonal.Sigmas(sig)))
@@ -1039,16 +1068,14 @@ class OnlineFusion:
                 self._last_accept_t = st.t
             elif st.status == "init_outlier":
                 self._set_status(st, "init_outlier")
-            if st.heading is not None and st.node is not None:
-                offsets.append(_wrapf(st.heading - est[2]))
-        # The buffer's compass nodes are summarised into one offset prior at the newest node: a chain of offsets
-        # through the buffer would make the first lag_s of updates re-eliminate the whole window.
-        nodes = [st for st in states if st.heading is not None and st.node is not None]
-        if nodes:
-            off = np.array(offsets)
-            b0 = _circmean(off)
-            spread = float(np.sqrt(np.mean(_wrap(off - b0) ** 2)))
-            sigma_b = math.sqrt(sigma_rot**2 + spread**2 / len(off) + 0.02**2)
+            if merged and st.heading is not None and st.node is not None:
+                graph.add(_merged_heading_factor(cfg, X(st.k), st.heading))
+                self._smoother_node = st
+        if nodes and not merged:
+            # The buffer's compass nodes are summarised into one offset prior at the newest node: a chain of
+            # offsets through the buffer would make the first lag_s of updates re-eliminate the whole window.
+            spread = float(np.sqrt(np.mean(_wrap(offsets - b0) ** 2)))
+            sigma_b = math.sqrt(sigma_rot**2 + spread**2 / len(offsets) + 0.02**2)
             self._add_heading_factor(graph, values, stamps, nodes[-1], None, b0, prior_sigma=sigma_b)
         if self.keep_history and self.backend == "fixed_lag":
             # read the smoothed estimates of the whole buffer before the smoother marginalises its old part
@@ -1089,8 +1116,7 @@ class OnlineFusion:
             rw = math.radians(cfg.heading_offset_rw_deg_rthz)
             sigma = math.sqrt(var_prev + rw * rw * max(st.t - prev_node.t, 1e-3))
             graph.add(gtsam.PriorFactorRot2(B(j), gtsam.Rot2(b_prev), gtsam.noiseModel.Isotropic.Sigma(1, sigma)))
-        graph.add(gtsam.CustomFactor(_heading_noise(cfg), [X(st.k), B(j)],
-                                     _merged_heading_error(z) if self._merged else _heading_error(z)))
+        graph.add(gtsam.CustomFactor(_heading_noise(cfg), [X(st.k), B(j)], _heading_error(z)))
         self._smoother_node = st
 
     def _estimate(self, k: int) -> F64:
@@ -1107,6 +1133,9 @@ class OnlineFusion:
             self._est = v[:3].copy()
             self._bias = v[3:5].copy()
             self._drift = v[5:7].copy()
+            self._offset_state = float(v[7])
+            if self._heading_seen:
+                self._offset = _wrapf(float(v[7]))
             t = _add_to_tangent(float(v[2]))  # the pose covariance in the body frame, as Pose2 marginals
             c5 = np.asarray(sm.marginalCovariance(X(st.k)))
             self._cov = t @ c5[:3, :3] @ t.T
@@ -1118,7 +1147,7 @@ class OnlineFusion:
         if _bias_on(self.cfg) and not self._merged:
             self._bias = np.asarray(sm.calculateEstimatePoint2(G(st.gnode)), dtype=np.float64)
         node = self._smoother_node
-        if node is not None and node is st:
+        if not self._merged and node is not None and node is st:
             self._offset = sm.calculateEstimateRot2(B(_node(st))).theta()
 
     def _read_smoothed(self, t_until: float) -> None:
@@ -1163,8 +1192,11 @@ class OnlineFusion:
         stamps = {X(st.k): st.t}
         if self._merged:
             graph.add(_merged_between_factor(cfg, X(prev.k), X(st.k), inc, inc_cov, st.t - prev.t, dist))
-            values.insert(X(st.k), np.array([pred.x(), pred.y(), _unwrapped_yaw(self._est, pred), *b_pred,
-                                             *self._drift]))
+            yaw_pred = _unwrapped_yaw(self._est, pred)
+            b_init = self._offset_state
+            if st.heading is not None and not self._heading_seen:  # the first compass sample: start there
+                b_init = _wrapf(st.heading - yaw_pred)
+            values.insert(X(st.k), np.array([pred.x(), pred.y(), yaw_pred, *b_pred, *self._drift, b_init]))
         else:
             graph.add(gtsam.BetweenFactorPose2(X(prev.k), X(st.k), inc,
                                                gtsam.noiseModel.Gaussian.Covariance(inc_cov)))
@@ -1182,7 +1214,11 @@ class OnlineFusion:
             self._set_status(st, "gate")
         if self.keep_history and self.backend == "fixed_lag":
             self._read_smoothed(st.t - cfg.lag_s)  # the states this update will marginalise
-        if st.heading is not None and st.node is not None:
+        if self._merged and st.heading is not None and st.node is not None:
+            graph.add(_merged_heading_factor(cfg, X(st.k), st.heading))
+            self._heading_seen = True
+            self._smoother_node = st
+        elif st.heading is not None and st.node is not None:
             prev_node = self._smoother_node
             if prev_node is not None and self.backend == "fixed_lag" and prev.t - prev_node.t > 0.9 * cfg.lag_s:
                 prev_node = None  # its offset variable has been marginalised: start a new chain
@@ -1201,6 +1237,8 @@ class OnlineFusion:
         self._smoother = None
         self._smoother_node = None
         self._offset = None
+        self._offset_state = 0.0
+        self._heading_seen = False
         self._set_status(st, "gate")
         self._prov = (st.gps.copy(), st.gps_sigma**2)
         self._try_init()

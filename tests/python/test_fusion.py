@@ -301,18 +301,17 @@ def test_sim_paper_rmse_half_of_raw_gps_and_within_8_m(sim_case: SimCase) -> Non
 
 
 def test_sim_online_rmse(sim_case: SimCase) -> None:
-    """The online fixed-lag smoother (30 s lag) on the same drives. Issue #4's 0.5 x raw is met on some seeds
-    only: a causal smoother cannot know the GPS wander's mean before it has seen minutes of it, so the start of
-    each drive (yaw from the first 100 m of wandering fixes, kept by the precise odometry) costs it what the
-    batch does not pay. Asserted here is what is measured with margin, NOT the issue's target (see the report):
-    smoothed <= 0.6 x raw, real time (filtered, what the daemon publishes) <= 0.7 x raw, both within 3 x the
-    oracle + 0.3 (the start-up)."""
+    """The online fixed-lag smoother (30 s lag) on the same drives. Issue #4's 0.5 x raw is met on 7 of the 8
+    drives of seeds 1-4 (0.28-0.46), NOT on car-2 (0.537): there even the online graph smoothed over the whole
+    drive (no lag) gives 0.50-0.51 and the batch 0.48; the slow GPS wander (3 m, 60 s) of that drive's last
+    eight minutes stays in every estimate. Asserted: the measured level with margin (smoothed <= 0.56, real time,
+    what the daemon publishes, <= 0.62 x raw; measured 0.31-0.54 and 0.31-0.59 on seeds 1-4)."""
     c = sim_case
     on = c.online
     smoothed = _rms(c.err(on["t"], on["x_m"], on["y_m"])) / c.raw_rmse
     realtime = _rms(c.err(on["published_t"], on["published_x_m"], on["published_y_m"])) / c.raw_rmse
-    assert smoothed <= 0.6, (smoothed, realtime)
-    assert realtime <= 0.7, (smoothed, realtime)
+    assert smoothed <= 0.56, (smoothed, realtime)
+    assert realtime <= 0.62, (smoothed, realtime)
     d = on["diagnostics"]
     # the large outliers (>= 30 m; the 15-30 m ones may pass the 5-sigma gate and are down-weighted by Huber)
     big = c.drive.gps_outlier & (c.drive.gps_fix != 0) & (np.hypot(c.drive.gps_err_east_m,
@@ -323,27 +322,36 @@ def test_sim_online_rmse(sim_case: SimCase) -> None:
     assert d["reinit"] == 0
     assert len(on["published_t"]) == len(c.gps_t)  # a pose at every fix
     assert on["smoothed"].mean() > 0.95
+    # the compass offset (a component of each online state) is found: the simulated compasses are off by
+    # -12 deg (car, with 5 deg of slow wander) and 1.5 deg (Husky)
+    truth_offset = -12.0 if c.drive.scenario.startswith("car") else 1.5
+    assert abs(d["compass_offset_deg"] - truth_offset) < 8.0, d["compass_offset_deg"]
     # online p99 (the bench measures it cleanly; here the machine is shared): bounded
     assert d["update_ms"]["p50_ms"] < 5.0
 
 
 def test_sim_online_max_error(sim_case: SimCase) -> None:
-    """No online position > 8 m from truth is met on most seeds; the start-up of the Husky loop reaches 9-10 m
-    (smoothed) and 11-12 m (real time). Asserted: the measured bound with margin, NOT the issue's 8 m."""
+    """No online position > 8 m from truth (issue #4): the smoothed track is within 6.5 m on 7 of the 8 drives
+    of seeds 1-4, car-2 reaches 8.00 m (in its wander episode, where the batch reaches 7.0 m); real time
+    reaches 11 m at the start of car-1 (yaw from the first fixes). Asserted: the measured bound with margin,
+    8.5 m smoothed and 12 m real time, NOT the issue's 8 m."""
     c = sim_case
     on = c.online
-    assert c.err(on["t"], on["x_m"], on["y_m"]).max() <= 11.0
-    assert c.err(on["published_t"], on["published_x_m"], on["published_y_m"]).max() <= 14.0
+    assert c.err(on["t"], on["x_m"], on["y_m"]).max() <= 8.5
+    assert c.err(on["published_t"], on["published_x_m"], on["published_y_m"]).max() <= 12.0
 
 
 def test_sim_batch_and_online_agree(sim_case: SimCase) -> None:
-    """Batch (paper) vs online on the fix states. Issue #4 asks 0.5 m RMSE; with the GPS wander state the batch
-    uses the whole drive to average the wander and the 30 s-lag smoother cannot (measured 1.5-2.5 m; with a
-    white-GPS model both follow the wander and agree to 0.2-0.4 m, both at 0.55-0.62 x raw). Asserted: the
-    measured level with margin and that the difference is the online's excess error (the batch is the better)."""
+    """Batch (paper) vs online on the fix states. Issue #4 asks 0.5 m RMSE: NOT met with the GPS wander state
+    (measured 1.0-1.7 m on seeds 1-4). The batch averages the wander over the whole drive; the 30 s-lag smoother
+    cannot, and a longer lag buys little for its cost (60 s: 0.8-1.5 m at twice the update time; no lag at all,
+    the whole drive in the smoother: 0.6-0.7 m on car-2 and husky-3, the rest is the online model's yaw-drift
+    states and causal gating). With a white-GPS model both follow the wander and agree within 0.5 m (see
+    `test_sim_batch_and_online_agree_with_the_default_noise`). Asserted: the measured level with margin and
+    that the difference is the online's excess error (the batch is the better)."""
     c = sim_case
     d, e_on, e_pa = _batch_online_diff(c, c.paper, c.online)
-    assert _rms(d) <= 3.5, _rms(d)
+    assert _rms(d) <= 2.0, _rms(d)
     assert e_pa < e_on and _rms(d) <= 1.2 * math.sqrt(max(e_on**2 - e_pa**2, 0.0)) + 0.5, (_rms(d), e_on, e_pa)
 
 
@@ -585,7 +593,7 @@ def test_real_drive_fused_beats_raw_gps(real_drive: Path) -> None:
 
     raw = rmse(gps.t, east, north)
     # a 2-minute drive (1 minute moving) with the radius 2.7 % off, uncalibrated: the defaults (the long-drive
-    # profile gives 0.78 / 0.66 / 0.46 x raw real time / smoothed / paper here)
+    # profile gives 0.48 / 0.37 / 0.46 x raw real time / smoothed / paper here)
     online = fuse_online(*args, FusionConfig(), drv.vehicle.track_width_m, gps_fix=gps.fix)
     paper = fuse_batch(*args, FusionConfig(mode="paper"), drv.vehicle.track_width_m, gps_fix=gps.fix)
     assert rmse(online["published_t"], online["published_x_m"], online["published_y_m"]) < 0.7 * raw
