@@ -40,6 +40,14 @@ from .timesync import ClockSync
 
 log = logging.getLogger("inertial_gateway.daemon")
 
+# before the fusion's work in a wheel chunk's stage 2 (20 Hz), the reader sleeps this long: the speeds just put
+# leave first (measured: their latency +0.6 ms at the median otherwise; the sleep costs 20 wake-ups/s)
+STAGE2_YIELD_S = 0.0002
+# GPS chunks and the diagnostics tick wait while a wheel output is due from this long before its hold_until() to
+# this long after it (the completing frame arrives 0.5-1 ms after hold_until; the GPS work takes 1-3 ms)
+WHEEL_WINDOW_BEFORE_S = 0.003
+WHEEL_WINDOW_AFTER_S = 0.0015
+
 Output = tuple[str, dict[str, Any]]
 
 WHEEL_CHANNEL = "wheels"  # recording channels raw/wheels, raw/gps (docs/zenoh-payloads.md)
@@ -222,18 +230,27 @@ class GatewayCore:
         The fusion needs the dead reckoning only for that pose and at GPS fixes, so the batches wait in
         ``_odom_pending`` until one of them (`_flush_odometry`): one fusion call per pose instead of one per
         10 ms. The fusion's result does not depend on how its odometry is chunked."""
+        due = self.pose_due()
         odom, self._odom_for_fusion = self._odom_for_fusion, None
         if odom is None:
             return []
         self._odom_pending.append(odom)
         t_last = float(odom[-1][0])
-        if self._last_pose_t is None or t_last - self._last_pose_t >= self._pose_period_s:
+        if due:
             self._flush_odometry()
             pose = self.fusion.pose_at(t_last)
             if pose is not None:
                 self._last_pose_t = t_last
                 return [self._pose_output(t_host, pose, "odometry")]
         return []
+
+    def pose_due(self) -> bool:
+        """Whether stage 2 (`wheel_stage2`) will hand the odometry to the fusion and propagate a pose now
+        ([zenoh] pose_rate_hz; a few hundred us of work)."""
+        odom = self._odom_for_fusion
+        if odom is None:
+            return False
+        return self._last_pose_t is None or float(odom[-1][0]) - self._last_pose_t >= self._pose_period_s
 
     def hold_until(self) -> float | None:
         """Host time before which no wheel bytes can complete an output, less a wake-up margin; None: unknown.
@@ -543,6 +560,7 @@ class SerialReader(threading.Thread):
         super().__init__(name=f"serial-{name}", daemon=True)
         self.min_read_interval_s = min_read_interval_s  # >0: let bytes gather between reads (fewer, larger chunks)
         self.hold_until = hold_until  # host time before which reading again is of no use (None: read at once)
+        self.next_due: float | None = None  # the last hold_until() (read by the other threads, lock-free)
         self.holds = 0
         self.held_s = 0.0
         self.channel = name
@@ -646,7 +664,7 @@ class SerialReader(threading.Thread):
             now = time.time()
             pause = self.min_read_interval_s - (now - t_host)
             if self.hold_until is not None:
-                until = self.hold_until()
+                until = self.next_due = self.hold_until()
                 if until is not None:
                     pause = max(pause, min(until - now, MAX_HOLD_S))
             if pause > MAX_HOLD_S:
@@ -666,6 +684,7 @@ class RecordingWriter(threading.Thread):
     """
 
     POLL_S = 0.25  # 4 wake-ups/s; ~130 items a batch (~1 ms of GIL): a wake-up costs more than an item here
+    YIELD_EVERY = 16  # items between GIL releases in a batch
 
     def __init__(self, path: Path, chunk_s: float, cfg: GatewayConfig) -> None:
         super().__init__(name="recorder", daemon=True)
@@ -689,7 +708,9 @@ class RecordingWriter(threading.Thread):
         items, self._items = self._items, []  # one atomic swap under the GIL; appends go to the new list
         self.max_batch = max(self.max_batch, len(items))
         rec = self.recorder
-        for kind, name, t_host, data in items:
+        for i, (kind, name, t_host, data) in enumerate(items):
+            if i % self.YIELD_EVERY == self.YIELD_EVERY - 1:
+                time.sleep(0)  # let a serial thread that waits for the GIL in (a batch holds it for ~1 ms)
             try:
                 if kind == "output":
                     rec.output_json(name, t_host, data)
@@ -742,6 +763,7 @@ class Daemon:
         self._t_last = -math.inf
         self.core: GatewayCore | None = None
         self.readers: list[SerialReader] = []
+        self._wheel_reader: SerialReader | None = None
         self.recorder: RecordingWriter | None = None
         self.zout: Any = None
         self.metrics = ProcessMetrics()
@@ -790,6 +812,28 @@ class Daemon:
             # serial arrival -> first outputs of the chunk published: the daemon's share of the end-to-end latency
             self.data_path_s.append(time.time() - t_host)
         return produced or bool(encoded)
+
+    def _wait_out_wheel_window(self) -> None:
+        """Before a GPS chunk or the diagnostics tick (1-3 ms under the core lock), wait until the wheel reader's
+        next output has gone out if it is due within `WHEEL_WINDOW_BEFORE_S`: the speeds then do not wait for
+        the fusion (measured: 2 ms at the median for the 5 % of speeds that came with a GPS fix). The chunk keeps
+        its arrival time; a fix is at most a few ms later."""
+        reader = self._wheel_reader
+        due = None if reader is None else reader.next_due
+        if due is None:
+            return
+        now = time.time()
+        if due - WHEEL_WINDOW_BEFORE_S <= now < due + WHEEL_WINDOW_AFTER_S:
+            time.sleep(due + WHEEL_WINDOW_AFTER_S - now)
+
+    def _wheel_stage2(self, t_host: float, _data: bytes) -> list[Output]:
+        """`GatewayCore.wheel_stage2`; when it will run the fusion, the CPU is first given up for a moment so that
+        Zenoh's transmit thread sends the speeds just put (else they wait for the fusion's work: +0.6 ms)."""
+        core = self.core
+        assert core is not None
+        if core.pose_due():
+            time.sleep(STAGE2_YIELD_S)  # (os.sched_yield measured half as good)
+        return core.wheel_stage2(t_host)
 
     def _process_diagnostics(self) -> dict[str, Any]:
         """The non-pure part of diagnostics (never recorded): process, serial ports, Zenoh, recording."""
@@ -846,7 +890,7 @@ class Daemon:
         self._open_recorder()
         core = self.core
         ports: list[tuple[str, SerialPortConfig, tuple[Callable[[float, bytes], list[Output]], ...]]] = [
-            (WHEEL_CHANNEL, self.cfg.wheels_serial, (core.wheel_stage1, lambda t, _d: core.wheel_stage2(t))),
+            (WHEEL_CHANNEL, self.cfg.wheels_serial, (core.wheel_stage1, self._wheel_stage2)),
             (GPS_CHANNEL, self.cfg.gps_serial, (core.on_gps_bytes,)),
         ]
         for channel, port, stages in ports:
@@ -854,6 +898,8 @@ class Daemon:
                 continue
 
             def on_bytes(t_host: float, data: bytes, channel: str = channel, stages: Any = stages) -> None:
+                if channel != WHEEL_CHANNEL:
+                    self._wait_out_wheel_window()
                 self._handle(channel, stages, t_host, data)
 
             # with [zenoh] publish_batch_s, outputs wait anyway: reading at half that period costs nothing more
@@ -868,6 +914,8 @@ class Daemon:
                     hold_until=core.hold_until if channel == WHEEL_CHANNEL else None,
                 )
             )
+            if channel == WHEEL_CHANNEL:
+                self._wheel_reader = self.readers[-1]
         previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         for r in self.readers:
             r.start()
@@ -893,6 +941,7 @@ class Daemon:
                 next_tick += period
                 if time.monotonic() > next_tick:  # we fell behind (suspend): do not burst
                     next_tick = time.monotonic() + period
+                self._wait_out_wheel_window()
                 self._handle(TICK_CHANNEL, (lambda t, _d: core.tick(t),), time.time(), b"")
                 if all(r.is_alive() and time.monotonic() - r.heartbeat < 5.0 for r in self.readers):
                     notifier.notify("WATCHDOG=1")

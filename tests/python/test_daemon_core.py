@@ -314,3 +314,41 @@ def test_daemon_threads_carry_their_names_at_the_os_level() -> None:
     t.start()
     t.join()
     assert seen == ["serial-wheels-a"]
+
+
+def test_pose_due_says_when_stage_2_runs_the_fusion() -> None:
+    """`GatewayCore.pose_due` (the daemon yields the CPU before such a stage 2) is True exactly when the stage
+    then hands the odometry to the fusion: a pose at [zenoh] pose_rate_hz once the fusion has a fix."""
+    core = GatewayCore(_cfg())
+    due_and_pose = []
+    for ch, t, data in make_inputs(6.0):
+        if ch == "gps":
+            core.on_gps_bytes(t, data)
+            continue
+        core.wheel_stage1(t, data)
+        due = core.pose_due()
+        out = core.wheel_stage2(t)
+        due_and_pose.append((due, any(k == "pose" for k, _ in out)))
+    assert any(d for d, _ in due_and_pose) and not all(d for d, _ in due_and_pose)
+    assert all(d for d, pose in due_and_pose if pose)  # every propagated pose came from a due stage 2
+    n_due = sum(d for d, _ in due_and_pose)
+    n_pose = sum(p for _, p in due_and_pose)
+    assert n_pose >= 0.8 * n_due, (n_pose, n_due)  # due but no pose: only before the fusion's first fix
+
+
+def test_gps_work_waits_out_the_wheel_window() -> None:
+    """A GPS chunk (or the tick) arriving just before a wheel output is due waits until just after it; outside
+    that window it is handled at once."""
+    import time
+    from types import SimpleNamespace
+
+    from inertial_gateway import daemon as dm
+
+    d = dm.Daemon(_cfg())
+    d._wheel_reader = SimpleNamespace(next_due=None)  # type: ignore[assignment]
+    for due_in, expect_wait in ((None, 0.0), (0.02, 0.0), (-0.01, 0.0), (0.001, 0.001 + dm.WHEEL_WINDOW_AFTER_S)):
+        d._wheel_reader.next_due = None if due_in is None else time.time() + due_in
+        t0 = time.perf_counter()
+        d._wait_out_wheel_window()
+        waited = time.perf_counter() - t0
+        assert expect_wait - 2e-4 <= waited <= expect_wait + 3e-3, (due_in, waited)
