@@ -17,12 +17,15 @@ output's averaging interval (the data's age, including the filling of a 4-sample
 Beside it, the daemon with ``[zenoh] publish_batch_s = 0.01`` (outputs published in 10 ms batches: fewer pipeline
 calls, up to 10 ms more latency), and the alternative floor: a bare relay process (pyserial read -> Zenoh put of
 the raw chunk, no decoding or estimation) measured the same way, showing what the pty, pyserial, Python and Zenoh
-cost by themselves. The first row has the two wheel nodes sampling in step (the receiver forwards their packets
+cost by themselves, and "pty read only": pyserial opens the port, a select and a read per chunk, nothing else
+(the issue's yardstick, "reading 3,200 small frames/s from a pty in Python alone"). The first row has the two wheel nodes sampling in step (the receiver forwards their packets
 back to back: the most serial reads); "nodes out of step" shifts node 1 by 0.43 of a packet period, as two
 free-running nodes usually are.
 
 CPU: user + system time of the daemon process (all its threads) over the measurement window, in percent of one
-core. Targets: p99 latency under 2 ms, CPU under 10 %.
+core, and by thread (named at the OS level). The machine's speed drifts by tens of percent over minutes (a shared
+VM), so the set-ups take turns in rounds and the median per set-up is reported, with the ratio of the daemon to
+each floor round by round. Targets: p99 latency under 2 ms, CPU under 10 %.
 """
 
 from __future__ import annotations
@@ -74,6 +77,30 @@ while True:
         break
     if d:
         pub.put(json.dumps({"t_host": time.time(), "n": len(d)}))
+"""
+
+
+# the issue's yardstick ("reading 3,200 small frames/s from a pty in Python alone costs about 5 %"): pyserial
+# opens the port, each chunk is taken with one select and one read, nothing else
+READ_ONLY = r"""
+import os, select, sys, time, serial
+port = sys.argv[1]
+while True:
+    try:
+        ser = serial.Serial(port, 1000000, timeout=0.01)
+        break
+    except serial.SerialException:
+        time.sleep(0.05)
+fd = ser.fileno()
+while True:
+    if select.select([fd], [], [], 0.05)[0]:
+        try:
+            if not os.read(fd, 65536):
+                break
+        except BlockingIOError:
+            pass
+        except OSError:  # the writer closed the pty at the end
+            break
 """
 
 
@@ -150,7 +177,9 @@ def _thread_cpu_s(pid: int) -> dict[str, float]:
     return out
 
 
-def run_once(args: argparse.Namespace, relay: bool, batch_s: float = 0.0, node_phase: float = 0.0) -> dict[str, Any]:
+def run_once(
+    args: argparse.Namespace, relay: bool, batch_s: float = 0.0, node_phase: float = 0.0, read_only: bool = False
+) -> dict[str, Any]:
     env = {**os.environ, "RUST_LOG": "error"}
     with tempfile.TemporaryDirectory(prefix="bench-daemon-") as tmp_s:
         tmp = Path(tmp_s)
@@ -184,7 +213,10 @@ def run_once(args: argparse.Namespace, relay: bool, batch_s: float = 0.0, node_p
             started.append(feeder)
             assert feeder.stdout is not None
             json.loads(feeder.stdout.readline())
-            if relay:
+            if read_only:
+                target = subprocess.Popen([sys.executable, "-c", READ_ONLY, str(wheels)], env=env)
+                prefix, keys = "", ()
+            elif relay:
                 target = subprocess.Popen([sys.executable, "-c", RELAY, str(wheels), f"tcp/127.0.0.1:{port}"], env=env)
                 prefix, keys = "vehicle/bench", ("wheels/left/speed",)
             else:
@@ -196,6 +228,16 @@ def run_once(args: argparse.Namespace, relay: bool, batch_s: float = 0.0, node_p
                 )
                 prefix, keys = "vehicle/bench", ("wheels/left/speed", "wheels/right/speed")
             started.append(target)
+            if read_only:
+                time.sleep(args.warmup)
+                ps = psutil.Process(target.pid)
+                c0, w0 = ps.cpu_times(), time.monotonic()
+                time.sleep(args.duration)
+                c1, w1 = ps.cpu_times(), time.monotonic()
+                cpu = 100.0 * ((c1.user + c1.system) - (c0.user + c0.system)) / (w1 - w0)
+                none = np.array([])
+                return {"lat": none, "age": none, "cpu": cpu, "rss_mb": ps.memory_info().rss / 1e6, "rate_left": 0.0,
+                        "threads": {}}
             wait_listening(port, target)
             sub = subprocess.Popen(
                 [
@@ -254,62 +296,88 @@ def run_once(args: argparse.Namespace, relay: bool, batch_s: float = 0.0, node_p
                 p.wait(timeout=10)
 
 
+def _merge(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Rounds of one set-up: latencies pooled, CPU per round kept (its median is reported), threads by median."""
+    cpus = [r["cpu"] for r in runs]
+    names = {k for r in runs for k in r["threads"]}
+    return {
+        "lat": np.concatenate([r["lat"] for r in runs]),
+        "age": np.concatenate([r["age"] for r in runs]),
+        "cpu": float(np.median(cpus)),
+        "cpus": cpus,
+        "rss_mb": max(r["rss_mb"] for r in runs),
+        "rate_left": float(np.median([r["rate_left"] for r in runs])),
+        "threads": {k: float(np.median([r["threads"].get(k, 0.0) for r in runs])) for k in names},
+    }
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--duration", type=float, default=20.0, help="measurement window, s")
+    ap.add_argument("--duration", type=float, default=12.0, help="measurement window per round, s")
+    ap.add_argument("--rounds", type=int, default=3, help="rounds; each runs every set-up once, in turn")
     ap.add_argument("--warmup", type=float, default=6.0, help="before measuring (bias initialisation), s")
     ap.add_argument("--no-record", dest="record", action="store_false", help="daemon without MCAP recording")
     ap.add_argument("--express", action="store_true", help="Zenoh express publishers (no batching)")
-    ap.add_argument("--skip-relay", action="store_true", help="do not measure the bare relay floor")
+    ap.add_argument("--skip-relay", action="store_true", help="do not measure the relay and read-only floors")
     ap.add_argument("--skip-batch", action="store_true", help="do not measure [zenoh] publish_batch_s = 0.01")
     ap.add_argument("--skip-phase", action="store_true", help="do not measure the nodes out of step")
     args, _ = ap.parse_known_args()
-    rows = []
-    results = {"daemon": run_once(args, relay=False)}
+    setups: dict[str, dict[str, Any]] = {"daemon": {"relay": False}}
     if not args.skip_phase:
         # two free-running nodes are usually not in step (their clocks drift apart by tens of ppm)
-        results["daemon, nodes out of step"] = run_once(args, relay=False, node_phase=0.43)
+        setups["daemon, nodes out of step"] = {"relay": False, "node_phase": 0.43}
     if not args.skip_batch:
-        results["daemon, batch 10 ms"] = run_once(args, relay=False, batch_s=0.01)
+        setups["daemon, batch 10 ms"] = {"relay": False, "batch_s": 0.01}
     if not args.skip_relay:
-        results["bare relay (floor)"] = run_once(args, relay=True)
+        setups["bare relay (floor)"] = {"relay": True}
+        setups["pty read only (floor)"] = {"relay": False, "read_only": True}
+    # the machine's speed drifts by tens of % over minutes (a shared VM): the set-ups take turns, round by round,
+    # and the CPU reported is the median over the rounds
+    runs: dict[str, list[dict[str, Any]]] = {name: [] for name in setups}
+    for _ in range(args.rounds):
+        for name, kw in setups.items():
+            runs[name].append(run_once(args, **kw))
+    results = {name: _merge(r) for name, r in runs.items()}
     load = os.getloadavg()
     print(
-        f"2 wheels x 1660 Hz (830 frames/s) + GPS 5 Hz, {args.duration:.0f} s window, recording "
+        f"2 wheels x 1660 Hz (830 frames/s) + GPS 5 Hz, {args.rounds} rounds of {args.duration:.0f} s, recording "
         f"{'on' if args.record else 'off'}, express {'on' if args.express else 'off'}; load average "
         f"{load[0]:.2f} on {os.cpu_count()} cores (other work on the machine shows in the tails)"
     )
     print("latency: frame = write of the wheel's frame that completed the output -> subscriber (the issue's measure);")
     print("         age = end of the output's averaging interval -> subscriber (includes 4-sample packet filling)")
+    print("CPU: median over the rounds (each round's value in brackets)")
     print(
         f"{'set-up':<26} {'msgs':>6} {'frame p50':>9} {'p99':>7} {'max':>7} {'age p50':>8} {'p99':>7}"
-        f" {'CPU %':>6} {'RSS MB':>6} {'left Hz':>7}"
+        f" {'CPU %':>6} {'RSS MB':>6} {'left Hz':>7}  rounds"
     )
+
+    def pct(a: np.ndarray, q: float) -> float:
+        return float(np.percentile(a, q)) if a.size else float("nan")
+
     for name, r in results.items():
         lat, age = r["lat"] * 1e3, r["age"] * 1e3
-
-        def pct(a: np.ndarray, q: float) -> float:
-            return float(np.percentile(a, q)) if a.size else float("nan")
-
-        rows.append((name, pct(lat, 99), r["cpu"]))
         print(
             f"{name:<26} {lat.size:>6} {pct(lat, 50):>9.3f} {pct(lat, 99):>7.3f} {pct(lat, 100):>7.2f}"
             f" {pct(age, 50):>8.3f} {pct(age, 99):>7.3f} {r['cpu']:>6.1f} {r['rss_mb']:>6.0f} {r['rate_left']:>7.1f}"
+            f"  [{', '.join(f'{c:.1f}' for c in r['cpus'])}]"
         )
     for name, r in results.items():
-        if "relay" in name:
-            continue
-        busy = sorted(((v, k) for k, v in r["threads"].items() if v >= 0.05), reverse=True)
-        print(f"  {name}: CPU by thread, %: " + ", ".join(f"{k} {v:.1f}" for v, k in busy))
-    name, p99, cpu = rows[0]
+        if r["threads"]:
+            busy = sorted(((v, k) for k, v in r["threads"].items() if v >= 0.05), reverse=True)
+            print(f"  {name}: CPU by thread, %: " + ", ".join(f"{k} {v:.1f}" for v, k in busy))
+    d = results["daemon"]
+    p99, cpu = pct(d["lat"] * 1e3, 99), d["cpu"]
     print(
-        f"targets ({name}): p99 < 2 ms: {'met' if p99 < 2.0 else 'NOT met'} ({p99:.3f} ms); "
+        f"targets (daemon): p99 < 2 ms: {'met' if p99 < 2.0 else 'NOT met'} ({p99:.3f} ms); "
         f"CPU < 10 % of one core: {'met' if cpu < 10.0 else 'NOT met'} ({cpu:.1f} %)"
     )
-    floor = results.get("bare relay (floor)")
-    if floor is not None and floor["cpu"] > 0:
-        # the machine's speed varies (a shared VM): the ratio to the floor measured in the same run is steadier
-        print(f"CPU relative to the bare relay floor of this run: {cpu / floor['cpu']:.2f} x ({floor['cpu']:.1f} %)")
+    for floor_name in ("bare relay (floor)", "pty read only (floor)"):
+        floor = results.get(floor_name)
+        if floor is not None and floor["cpu"] > 0:
+            ratios = [a / b for a, b in zip(d["cpus"], floor["cpus"], strict=True)]
+            print(f"daemon / {floor_name}: {np.median(ratios):.2f} x (per round: "
+                  + ", ".join(f"{x:.2f}" for x in ratios) + ")")
     return 0
 
 
