@@ -158,11 +158,7 @@ class _OdomTrack:
         self._lo = 0
         self._hi = 0
         self._last: tuple[float, ...] | None = None  # t, x, y, yaw_unwrapped, sl, sr of the newest sample
-        self._corr = (0.0, 0.0, 0.0)  # re-basing transform applied to the given poses
-        self.rebases = 0
-        self.dropped = 0
-        self._turns = 0  # wrap count of the newest sample's yaw
-        self._last_yaw_c = 0.0  # its re-based, not unwrapped yaw
+        self._cont = speedcore.DrContinuity(track_width_m)  # drops, re-bases and unwraps (continuity.rs)
 
     def __len__(self) -> int:
         return self._hi - self._lo + sum(len(c[0]) for c in self._chunks)
@@ -192,54 +188,17 @@ class _OdomTrack:
         sr = np.asarray(batch.s_right_m, dtype=np.float64)
         v = np.asarray(batch.v_m_s, dtype=np.float64)
         w = np.asarray(batch.yaw_rate_rad_s, dtype=np.float64)
-        # drop samples not newer than what we have (a repeated or out-of-order chunk)
-        t_prev = -math.inf if self._last is None else self._last[0]
-        keep = np.ones(len(t), dtype=bool)
-        keep[0] = t[0] > t_prev
-        if len(t) > 1:
-            keep[1:] = np.diff(np.maximum.accumulate(t)) > 0
-        keep &= np.isfinite(t) & np.isfinite(x) & np.isfinite(y) & np.isfinite(yaw)
-        if not keep.all():
-            self.dropped += int((~keep).sum())
-            t, x, y, yaw, sl, sr, v, w = (a[keep] for a in (t, x, y, yaw, sl, sr, v, w))
+        # drop samples not newer than what we have or not finite, re-base across re-anchoring jumps, unwrap yaw
+        keep, (x, y, yaw) = self._cont.process(t, x, y, yaw, sl, sr)
+        if len(x) < len(t):
+            t, sl, sr, v, w = (a[keep] for a in (t, sl, sr, v, w))
             if len(t) == 0:
                 return
-        x, y, yaw = self._continuous(x, y, yaw, sl, sr)
         self._chunks.append((t, x, y, yaw, sl, sr, v, w))
         self._last = (float(t[-1]), float(x[-1]), float(y[-1]), float(yaw[-1]), float(sl[-1]), float(sr[-1]))
 
-    def _continuous(self, x: F64, y: F64, yaw: F64, sl: F64, sr: F64) -> tuple[F64, F64, F64]:
-        """Apply the re-basing transform, detect unexplained jumps, unwrap yaw.
-
-        Every output sample is a function of its raw sample, the transform in force and integer wrap counts, so
-        the result does not depend on how the stream is chunked.
-        """
-        cx, cy, cyaw = _apply(self._corr, x, y, yaw)
-        if self._last is not None:
-            _, lx, ly, lyaw, lsl, lsr = self._last
-            dsl = np.diff(np.concatenate(([lsl], sl)))
-            dsr = np.diff(np.concatenate(([lsr], sr)))
-            ds = 0.5 * (dsl + dsr)  # eq. 16
-            dth = (dsr - dsl) / self.track_width_m
-            dpos = np.hypot(np.diff(np.concatenate(([lx], cx))), np.diff(np.concatenate(([ly], cy))))
-            dyaw = _wrap(np.diff(np.concatenate(([lyaw], cyaw))))
-            jump = (np.abs(dpos - np.abs(ds)) > 0.5 + 0.5 * np.abs(ds)) | (
-                np.abs(_wrap(dyaw - dth)) > 0.2 + 0.5 * np.abs(dth))
-            for j in np.flatnonzero(jump):
-                # re-base so that this sample is the previous one composed with the eq. 16 step
-                bx, by, byaw = (lx, ly, lyaw) if j == 0 else (float(cx[j - 1]), float(cy[j - 1]), float(cyaw[j - 1]))
-                h = byaw + 0.5 * dth[j]
-                want = (bx + ds[j] * math.cos(h), by + ds[j] * math.sin(h), byaw + dth[j])
-                self._corr = _compose(want, _inverse((float(x[j]), float(y[j]), float(yaw[j]))))
-                cx[j:], cy[j:], cyaw[j:] = _apply(self._corr, x[j:], y[j:], yaw[j:])
-                self.rebases += 1
-        # unwrap with integer wrap counts continuing from the previous sample
-        prev = cyaw[:1] if self._last is None else np.array([self._last_yaw_c])
-        steps = np.rint((np.concatenate((prev, cyaw[:-1])) - cyaw) / _TWO_PI).astype(np.int64)
-        turns = self._turns + np.cumsum(steps)
-        self._turns = int(turns[-1])
-        self._last_yaw_c = float(cyaw[-1])
-        return cx, cy, cyaw + _TWO_PI * turns
+    rebases = property(lambda self: self._cont.rebases)  # jumps removed (`speedcore.DrContinuity`)
+    dropped = property(lambda self: self._cont.dropped)  # samples dropped (not newer, not finite)
 
     def _consolidate(self) -> None:
         """Move the appended chunks into the buffer (amortised: the buffer doubles when full)."""
@@ -302,23 +261,6 @@ class _OdomTrack:
         cols = [np.concatenate(([p0[n]], col[sl], [p1[n]])) for n, col in enumerate((self.x, self.y, self.yaw, self.sl,
                                                                                        self.sr))]
         return t, cols[0], cols[1], cols[2], cols[3], cols[4]
-
-
-def _compose(a: tuple[float, float, float], b: tuple[float, float, float]) -> tuple[float, float, float]:
-    c, s = math.cos(a[2]), math.sin(a[2])
-    return (a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], a[2] + b[2])
-
-
-def _inverse(a: tuple[float, float, float]) -> tuple[float, float, float]:
-    c, s = math.cos(a[2]), math.sin(a[2])
-    return (-c * a[0] - s * a[1], s * a[0] - c * a[1], -a[2])
-
-
-def _apply(tf: tuple[float, float, float], x: F64, y: F64, yaw: F64) -> tuple[F64, F64, F64]:
-    if tf == (0.0, 0.0, 0.0):
-        return x.copy(), y.copy(), yaw.copy()
-    c, s = math.cos(tf[2]), math.sin(tf[2])
-    return tf[0] + c * x - s * y, tf[1] + s * x + c * y, yaw + tf[2]
 
 
 # ================================================================================================ noise models

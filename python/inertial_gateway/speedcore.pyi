@@ -275,6 +275,27 @@ def step_noise(
     their variances under the noise model of `preintegrate`, whose fraction is taken of each interval's total
     (``interval``: the interval of each step, non-negative integers; None: one interval)."""
 
+class DrContinuity:
+    """The dead-reckoning stream as the fusion takes it: samples not newer than the newest or not finite are
+    dropped, a jump of the given poses that the wheel distances do not explain (re-anchoring) is removed by
+    re-basing onto the eq. 16 step, yaw is unwrapped; independent of the chunking."""
+
+    def __init__(self, track_width_m: float) -> None: ...
+    def process(
+        self,
+        t: npt.ArrayLike,
+        x: npt.ArrayLike,
+        y: npt.ArrayLike,
+        yaw: npt.ArrayLike,
+        s_left_m: npt.ArrayLike,
+        s_right_m: npt.ArrayLike,
+    ) -> tuple[npt.NDArray[np.bool_], tuple[F64, F64, F64]]:
+        """(keep mask, x, y, yaw unwrapped of the kept samples)."""
+    @property
+    def rebases(self) -> int: ...
+    @property
+    def dropped(self) -> int: ...
+
 class DeadReckoning:
     """Differential dead reckoning, paper eq. 16 (midpoint heading); yaw kept wrapped to (-pi, pi]."""
 

@@ -11,6 +11,7 @@ use numpy::{
 use pyo3::prelude::*;
 
 use speedcore::bias_init::BiasInit;
+use speedcore::continuity::DrContinuity;
 use speedcore::kalman_rate::{self, KalmanRate};
 use speedcore::noise::GyroNoise;
 use speedcore::odometry::{self, AxleAxis, DeadReckoning};
@@ -585,12 +586,77 @@ fn step_noise<'py>(
     ))
 }
 
+/// speedcore::continuity::DrContinuity.
+#[pyclass(name = "DrContinuity", module = "inertial_gateway.speedcore")]
+pub struct PyDrContinuity {
+    inner: DrContinuity,
+    keep: Vec<bool>,
+}
+
+#[pymethods]
+impl PyDrContinuity {
+    #[new]
+    fn new(track_width_m: f64) -> PyResult<Self> {
+        Ok(Self {
+            inner: DrContinuity::new(track_width_m).map_err(to_py)?,
+            keep: Vec::new(),
+        })
+    }
+
+    /// (keep mask, x, y, yaw_unwrapped of the kept samples).
+    #[allow(clippy::too_many_arguments)]
+    fn process<'py>(
+        &mut self,
+        py: Python<'py>,
+        t: Arr1<'py>,
+        x: Arr1<'py>,
+        y: Arr1<'py>,
+        yaw: Arr1<'py>,
+        s_left_m: Arr1<'py>,
+        s_right_m: Arr1<'py>,
+    ) -> PyResult<(Bound<'py, PyArray1<bool>>, Cols3<'py>)> {
+        let mut out = [Vec::new(), Vec::new(), Vec::new()];
+        self.inner
+            .process(
+                &slice1(&t),
+                &slice1(&x),
+                &slice1(&y),
+                &slice1(&yaw),
+                &slice1(&s_left_m),
+                &slice1(&s_right_m),
+                &mut self.keep,
+                &mut out,
+            )
+            .map_err(to_py)?;
+        let [ox, oy, oyaw] = out;
+        Ok((
+            PyArray1::from_slice(py, &self.keep),
+            (
+                PyArray1::from_vec(py, ox),
+                PyArray1::from_vec(py, oy),
+                PyArray1::from_vec(py, oyaw),
+            ),
+        ))
+    }
+
+    #[getter]
+    fn rebases(&self) -> u64 {
+        self.inner.rebases()
+    }
+
+    #[getter]
+    fn dropped(&self) -> u64 {
+        self.inner.dropped()
+    }
+}
+
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyGyroNoise>()?;
     m.add_class::<PyBiasInit>()?;
     m.add_class::<PyKalmanRate>()?;
     m.add_class::<PyRlsRate>()?;
     m.add_class::<PyDeadReckoning>()?;
+    m.add_class::<PyDrContinuity>()?;
     m.add_function(wrap_pyfunction!(axle_rate, m)?)?;
     m.add_function(wrap_pyfunction!(preintegrate, m)?)?;
     m.add_function(wrap_pyfunction!(step_noise, m)?)?;

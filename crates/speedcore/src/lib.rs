@@ -5,7 +5,8 @@
 //! - [`clock`], [`stream`]: node clocks onto host time (lower-envelope fit) and the daemon's whole wheel path per
 //!   serial chunk (decode, map, pipeline, gap events, next-output bound).
 //! - [`pipeline`]: the streaming per-wheel estimation and dead reckoning of the daemon and offline processing.
-//! - [`preintegration`]: dead-reckoning steps into one SE(2) increment and covariance (the fusion's odometry).
+//! - [`preintegration`], [`continuity`]: the fusion's odometry: dead-reckoning steps into one SE(2) increment and
+//!   covariance; the stream re-based across re-anchoring jumps, yaw unwrapped.
 //! - [`noise`], [`bias_init`], [`kalman_rate`], [`rls_rate`], [`odometry`]: the estimators of section III of
 //!   Shah et al. (static bias KF, eqs. 1-3; 2-state KF, eqs. 4-12; RLS, eqs. 13-14) and dead reckoning (eq. 16).
 #![forbid(unsafe_code)]
@@ -20,6 +21,7 @@ pub mod protocol;
 
 pub mod bias_init;
 pub mod clock;
+pub mod continuity;
 pub mod kalman_rate;
 pub mod noise;
 pub mod odometry;
