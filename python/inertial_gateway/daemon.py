@@ -782,7 +782,8 @@ class Daemon:
         last = len(stages) - 1
         with self.lock:
             # two reader threads: keep the host times handed to the core (and recorded) non-decreasing; a chunk
-            # that waited for the lock while the other port's was processed takes that one's time (< 2 ms later)
+            # that waited for the lock, or waited out the wheel window, while the other port's was processed takes
+            # that one's time (< 5 ms later: within the GPS receiver's own latency, which the fix times carry)
             t_host = max(t_host, self._t_last)
             self._t_last = t_host
             if rec is not None:
