@@ -256,7 +256,7 @@ def preintegrate(
     yaw_rad_rtm: float,
 ) -> tuple[tuple[float, float, float], F64]:
     """Dead-reckoning poses of one interval (yaw continuous) pre-integrated into the relative pose of its end
-    points (dx, dy, dtheta wrapped to [-pi, pi)) and its 3x3 covariance (the fusion's odometry noise: ``frac`` of
+    points (dx, dy, dtheta wrapped to (-pi, pi]) and its 3x3 covariance (the fusion's odometry noise: ``frac`` of
     each step component, random-walk floors in m/sqrt(s) and rad/sqrt(s), yaw noise in rad/sqrt(m)); fewer than
     two poses: the identity with zero covariance."""
 

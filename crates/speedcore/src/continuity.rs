@@ -8,10 +8,11 @@
 //!
 //! A step is a jump when its position change differs from the wheels' distance by more than `0.5 m + 0.5 |ds|`,
 //! or its yaw change from the wheels' `(ds_r - ds_l) / b` by more than `0.2 rad + 0.5 |dtheta|`.
-use std::f64::consts::{PI, TAU};
+use std::f64::consts::TAU;
 
-use crate::error::{Error, Result};
-use crate::noise::positive;
+use crate::error::Result;
+use crate::noise::{positive, same_len};
+use crate::odometry::wrap_angle;
 
 /// Position slack of the jump test (m), and its share of the step's distance.
 pub const JUMP_POS_M: f64 = 0.5;
@@ -35,11 +36,6 @@ fn apply(tf: &Pose, p: &Pose) -> Pose {
 fn inverse(a: &Pose) -> Pose {
     let (s, c) = a[2].sin_cos();
     [-c * a[0] - s * a[1], s * a[0] - c * a[1], -a[2]]
-}
-
-/// Wraps to [-pi, pi) (numpy's `(a + pi) % 2 pi - pi`).
-fn wrap(a: f64) -> f64 {
-    (a + PI).rem_euclid(TAU) - PI
 }
 
 /// The newest accepted sample: time, re-based pose (yaw unwrapped), cumulative wheel distances.
@@ -101,18 +97,14 @@ impl DrContinuity {
         out: &mut [Vec<f64>; 3],
     ) -> Result<()> {
         let n = t.len();
-        for (name, len) in [
-            ("x", x.len()),
-            ("y", y.len()),
-            ("yaw", yaw.len()),
-            ("s_left_m", s_left_m.len()),
-        ]
-        .into_iter()
-        .chain([("s_right_m", s_right_m.len())])
-        {
-            if len != n {
-                return Err(Error::Parameter(format!("{name}: length {len}, t has {n}")));
-            }
+        for (what, len) in [
+            ("x and t", x.len()),
+            ("y and t", y.len()),
+            ("yaw and t", yaw.len()),
+            ("s_left_m and t", s_left_m.len()),
+            ("s_right_m and t", s_right_m.len()),
+        ] {
+            same_len(what, len, n)?;
         }
         keep.clear();
         for i in 0..n {
@@ -131,9 +123,9 @@ impl DrContinuity {
                 let ds = 0.5 * (dsl + dsr); // eq. 16
                 let dth = (dsr - dsl) / self.track_width_m;
                 let dpos = (p[0] - l.pose[0]).hypot(p[1] - l.pose[1]);
-                let dyaw = wrap(p[2] - l.pose[2]);
+                let dyaw = wrap_angle(p[2] - l.pose[2]);
                 let jump = (dpos - ds.abs()).abs() > JUMP_POS_M + JUMP_SHARE * ds.abs()
-                    || wrap(dyaw - dth).abs() > JUMP_YAW_RAD + JUMP_SHARE * dth.abs();
+                    || wrap_angle(dyaw - dth).abs() > JUMP_YAW_RAD + JUMP_SHARE * dth.abs();
                 if jump {
                     // re-base so that this sample is the previous one composed with the eq. 16 step
                     let h = l.pose[2] + 0.5 * dth;

@@ -14,10 +14,10 @@
 //!
 //! With each step perturbed on the right, `d_i Exp(e_i)`, the error of the composite is
 //! `sum_i Ad(P_n^-1 P_{i+1}) e_i` (Pose2 adjoint `[[R, (y, -x)], [0, 1]]`), so `Sigma = sum_i Ad_i S_i Ad_i^T`.
-//! The increment is the relative pose of the end points, `P_0^-1 P_n` (yaw wrapped to [-pi, pi)).
-use std::f64::consts::PI;
-
+//! The increment is the relative pose of the end points, `P_0^-1 P_n` (yaw wrapped to (-pi, pi], as GTSAM's).
 use crate::error::{Error, Result};
+use crate::noise::same_len;
+use crate::odometry::wrap_angle;
 
 /// The odometry noise model of the fusion (see the module documentation).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -41,26 +41,11 @@ pub struct Increment {
     pub cov: [[f64; 3]; 3],
 }
 
-fn wrap_pi(a: f64) -> f64 {
-    let w = (a + PI).rem_euclid(2.0 * PI) - PI;
-    if w >= PI {
-        w - 2.0 * PI
-    } else {
-        w
-    }
-}
-
 fn check_lengths(t: &[f64], x: &[f64], y: &[f64], yaw: &[f64]) -> Result<usize> {
-    let n = t.len();
-    if x.len() != n || y.len() != n || yaw.len() != n {
-        return Err(Error::Parameter(format!(
-            "t, x, y and yaw must have the same length (got {n}, {}, {}, {})",
-            x.len(),
-            y.len(),
-            yaw.len()
-        )));
+    for (what, v) in [("x and t", x), ("y and t", y), ("yaw and t", yaw)] {
+        same_len(what, v.len(), t.len())?;
     }
-    Ok(n)
+    Ok(t.len())
 }
 
 /// Per-step body-frame increments `(dx, dy, dtheta)` and their variances.
@@ -169,7 +154,7 @@ pub fn preintegrate(
     Ok(Increment {
         dx_m: c0 * dxw + s0 * dyw,
         dy_m: -s0 * dxw + c0 * dyw,
-        dtheta_rad: wrap_pi(yaw[steps] - yaw[0]),
+        dtheta_rad: wrap_angle(yaw[steps] - yaw[0]),
         cov,
     })
 }
@@ -177,6 +162,7 @@ pub fn preintegrate(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::f64::consts::PI;
 
     const NOISE: StepNoise = StepNoise {
         frac: 0.1,
