@@ -277,9 +277,13 @@ def _step_noise(t: F64, x: F64, y: F64, yaw: F64, cfg: FusionConfig, interval: n
     - ``odom_noise_yaw_rad_rtm^2 |ds|`` on yaw: differential wheel noise and slip grow the yaw error with the
       distance driven (rad/sqrt(m)); 10 % of a yaw increment says nothing on a straight road.
     """
-    return speedcore.step_noise(  # type: ignore[no-any-return]
-        t, x, y, yaw, interval, cfg.odom_noise_frac if frac is None else frac, cfg.odom_noise_floor_m,
-        cfg.odom_noise_floor_rad, cfg.odom_noise_yaw_rad_rtm if yaw_rad_rtm is None else yaw_rad_rtm)
+    return speedcore.step_noise(t, x, y, yaw, interval, *_noise_args(cfg, frac, yaw_rad_rtm))  # type: ignore[no-any-return]
+
+
+def _noise_args(cfg: FusionConfig, frac: float | None, yaw_rad_rtm: float | None) -> tuple[float, float, float, float]:
+    """The step-noise parameters of speedcore (frac, floor_m, floor_rad, yaw_rad_rtm); None: the config's."""
+    return (cfg.odom_noise_frac if frac is None else frac, cfg.odom_noise_floor_m, cfg.odom_noise_floor_rad,
+            cfg.odom_noise_yaw_rad_rtm if yaw_rad_rtm is None else yaw_rad_rtm)
 
 
 def _preintegrate(t: F64, x: F64, y: F64, yaw: F64, cfg: FusionConfig, frac: float | None = None,
@@ -292,9 +296,7 @@ def _preintegrate(t: F64, x: F64, y: F64, yaw: F64, cfg: FusionConfig, frac: flo
     The step variances are those of `_step_noise` (its docstring); computed by `speedcore.preintegrate` (one
     call: this runs at every fix and every propagated pose).
     """
-    (dx, dy, dth), cov = speedcore.preintegrate(
-        t, x, y, yaw, cfg.odom_noise_frac if frac is None else frac, cfg.odom_noise_floor_m, cfg.odom_noise_floor_rad,
-        cfg.odom_noise_yaw_rad_rtm if yaw_rad_rtm is None else yaw_rad_rtm)
+    (dx, dy, dth), cov = speedcore.preintegrate(t, x, y, yaw, *_noise_args(cfg, frac, yaw_rad_rtm))
     return gtsam.Pose2(dx, dy, dth), cov
 
 
