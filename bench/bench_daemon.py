@@ -51,9 +51,21 @@ from test_daemon_feed import free_port, wait_listening
 
 OUTPUT_RATE_HZ = 100.0  # [filter] output_rate_hz (default)
 
-RELAY = r"""
-import json, sys, time, serial, zenoh
-port, ep = sys.argv[1], sys.argv[2]
+# both floor programs open the writer's pty as soon as it exists (argv[1])
+OPEN_PORT = r"""
+import sys, time, serial
+port = sys.argv[1]
+while True:
+    try:
+        ser = serial.Serial(port, 1000000, timeout=0.01)
+        break
+    except serial.SerialException:
+        time.sleep(0.05)
+"""
+
+RELAY = OPEN_PORT + r"""
+import json, zenoh
+ep = sys.argv[2]
 conf = zenoh.Config()
 conf.insert_json5("mode", '"peer"')
 conf.insert_json5("listen/endpoints", json.dumps([ep]))
@@ -61,12 +73,6 @@ conf.insert_json5("scouting/multicast/enabled", "false")
 s = zenoh.open(conf)
 pub = s.declare_publisher("vehicle/bench/wheels/left/speed", encoding=zenoh.Encoding.APPLICATION_JSON,
                           congestion_control=zenoh.CongestionControl.DROP)
-while True:
-    try:
-        ser = serial.Serial(port, 1000000, timeout=0.01)
-        break
-    except serial.SerialException:
-        time.sleep(0.05)
 while True:
     try:
         d = ser.read(1)
@@ -82,15 +88,8 @@ while True:
 
 # the issue's yardstick ("reading 3,200 small frames/s from a pty in Python alone costs about 5 %"): pyserial
 # opens the port, each chunk is taken with one select and one read, nothing else
-READ_ONLY = r"""
-import os, select, sys, time, serial
-port = sys.argv[1]
-while True:
-    try:
-        ser = serial.Serial(port, 1000000, timeout=0.01)
-        break
-    except serial.SerialException:
-        time.sleep(0.05)
+READ_ONLY = OPEN_PORT + r"""
+import os, select
 fd = ser.fileno()
 while True:
     if select.select([fd], [], [], 0.05)[0]:
