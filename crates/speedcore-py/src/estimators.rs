@@ -2,7 +2,6 @@
 //! error conversion only. Contract: python/inertial_gateway/speedcore.pyi. Batch calls take array-likes
 //! (float64 arrays without a copy), run the loop with the GIL released when the batch is long, and return new
 //! float64 arrays.
-use std::borrow::Cow;
 
 use numpy::ndarray::Array2;
 use numpy::{
@@ -18,11 +17,8 @@ use speedcore::odometry::{self, AxleAxis, DeadReckoning};
 use speedcore::preintegration::{self, StepNoise};
 use speedcore::rls_rate::RlsRate;
 
+use crate::arrays::{maybe_detach, rows3, slice1};
 use crate::errors::{to_py, ParameterError};
-
-/// Batches at least this long run with the GIL released (shorter ones are not worth the re-acquisition, which
-/// can wait for another thread's switch interval).
-const DETACH_MIN_SAMPLES: usize = 4096;
 
 // The text signature of KalmanRate.steady_state_gain writes this default out.
 const _: () = assert!(kalman_rate::DEFAULT_ITERATIONS == 100_000);
@@ -34,29 +30,6 @@ type Cols2<'py> = (Col<'py>, Col<'py>);
 type Cols3<'py> = (Col<'py>, Col<'py>, Col<'py>);
 type Mat<'py> = Bound<'py, PyArray2<f64>>;
 
-/// The array's data as a slice: borrowed when contiguous, else copied.
-fn slice1<'a>(a: &'a Arr1<'_>) -> Cow<'a, [f64]> {
-    match a.as_slice() {
-        Ok(s) => Cow::Borrowed(s),
-        Err(_) => Cow::Owned(a.as_array().to_vec()),
-    }
-}
-
-/// An (N, 3) array as a row-major slice of 3N values: borrowed when C-contiguous, else copied.
-fn rows3<'a>(name: &str, a: &'a Arr2<'_>) -> PyResult<Cow<'a, [f64]>> {
-    if a.shape()[1] != 3 {
-        return Err(ParameterError::new_err(format!(
-            "{name}: must have shape (N, 3), got {:?}",
-            a.shape()
-        )));
-    }
-    // as_slice() also accepts Fortran order, whose memory is column-major: borrow only C-contiguous data.
-    Ok(match a.as_slice() {
-        Ok(s) if a.is_c_contiguous() => Cow::Borrowed(s),
-        _ => Cow::Owned(a.as_array().iter().copied().collect()),
-    })
-}
-
 /// A 3-vector from an array-like of shape (3,).
 fn vec3(name: &str, a: &Arr1<'_>) -> PyResult<[f64; 3]> {
     let v = a.as_array();
@@ -67,15 +40,6 @@ fn vec3(name: &str, a: &Arr1<'_>) -> PyResult<[f64; 3]> {
         )));
     }
     Ok([v[0], v[1], v[2]])
-}
-
-/// Runs `f` with the GIL released if `n` is large.
-fn maybe_detach<T: Send>(py: Python<'_>, n: usize, f: impl FnOnce() -> T + Send) -> T {
-    if n >= DETACH_MIN_SAMPLES {
-        py.detach(f)
-    } else {
-        f()
-    }
 }
 
 /// A rate filter's batch `process` on a numpy column (GIL released for large batches): (omega, bias) columns.

@@ -1,6 +1,7 @@
 //! Thin pyo3 binding of speedcore as `inertial_gateway.speedcore`: type and error conversion only.
 use pyo3::prelude::*;
 
+mod arrays;
 mod errors;
 mod estimators;
 mod pipeline;

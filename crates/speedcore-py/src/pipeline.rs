@@ -2,11 +2,8 @@
 //! conversion only. Contract: python/inertial_gateway/speedcore.pyi; the Python API with dataclasses is
 //! python/inertial_gateway/pipeline.py. Inputs are array-likes (float64 / uint8 arrays without a copy), long
 //! batches run with the GIL released, outputs are new numpy arrays.
-use std::borrow::Cow;
 
-use numpy::{
-    AllowTypeChange, Element, PyArray1, PyArrayLike1, PyArrayLike2, PyUntypedArrayMethods,
-};
+use numpy::{AllowTypeChange, PyArray1, PyArrayLike1, PyArrayLike2};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
@@ -17,10 +14,8 @@ use speedcore::pipeline::{
     WheelPipeline, WheelSettings,
 };
 
+use crate::arrays::{maybe_detach, rows3, slice1};
 use crate::errors::{to_py, ParameterError};
-
-/// Batches at least this long run with the GIL released (as in estimators.rs).
-const DETACH_MIN_SAMPLES: usize = 4096;
 
 type Col<'py> = Bound<'py, PyArray1<f64>>;
 type Speeds<'py> = (Col<'py>, Col<'py>, Col<'py>, Col<'py>);
@@ -34,37 +29,6 @@ type Odom<'py> = (
     Col<'py>,
     Col<'py>,
 );
-
-/// The array's data as a slice: borrowed when contiguous, else copied.
-fn slice1<'a, T: Element + Copy>(a: &'a PyArrayLike1<'_, T, AllowTypeChange>) -> Cow<'a, [T]> {
-    match a.as_slice() {
-        Ok(s) => Cow::Borrowed(s),
-        Err(_) => Cow::Owned(a.as_array().to_vec()),
-    }
-}
-
-/// An (N, 3) array as a row-major slice of 3N values: borrowed when C-contiguous, else copied.
-fn rows3<'a>(a: &'a PyArrayLike2<'_, f64, AllowTypeChange>) -> PyResult<Cow<'a, [f64]>> {
-    if a.shape()[1] != 3 {
-        return Err(ParameterError::new_err(format!(
-            "gyro_rad_s: must have shape (N, 3), got {:?}",
-            a.shape()
-        )));
-    }
-    Ok(match a.as_slice() {
-        Ok(s) if a.is_c_contiguous() => Cow::Borrowed(s),
-        _ => Cow::Owned(a.as_array().iter().copied().collect()),
-    })
-}
-
-/// Runs `f` with the GIL released if `n` is large.
-fn maybe_detach<T: Send>(py: Python<'_>, n: usize, f: impl FnOnce() -> T + Send) -> T {
-    if n >= DETACH_MIN_SAMPLES {
-        py.detach(f)
-    } else {
-        f()
-    }
-}
 
 fn col<'py>(py: Python<'py>, v: &[f64]) -> Col<'py> {
     PyArray1::from_slice(py, v)
@@ -190,7 +154,7 @@ impl PyWheelPipeline {
         gyro_rad_s: PyArrayLike2<'py, f64, AllowTypeChange>,
     ) -> PyResult<Speeds<'py>> {
         let t = slice1(&t_s);
-        let g = rows3(&gyro_rad_s)?;
+        let g = rows3("gyro_rad_s", &gyro_rad_s)?;
         let (t, g): (&[f64], &[f64]) = (&t, &g);
         let (inner, out) = (&mut self.inner, &mut self.out);
         maybe_detach(py, t.len(), move || inner.feed(t, g, out)).map_err(to_py)?;
@@ -245,7 +209,7 @@ impl PyOdometryPipeline {
     ) -> PyResult<(Speeds<'py>, Speeds<'py>, Odom<'py>)> {
         let t = slice1(&t_s);
         let w = slice1(&wheel_index);
-        let g = rows3(&gyro_rad_s)?;
+        let g = rows3("gyro_rad_s", &gyro_rad_s)?;
         let (t, w, g): (&[f64], &[u8], &[f64]) = (&t, &w, &g);
         let (inner, out) = (&mut self.inner, &mut self.out);
         maybe_detach(py, t.len(), move || inner.feed(t, w, g, out)).map_err(to_py)?;

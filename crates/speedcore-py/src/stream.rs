@@ -14,11 +14,9 @@ use speedcore::stream::{
     self, GapEvent, NodeStatusReport, StreamEvent, StreamOutputs, StreamSettings, WheelStream,
 };
 
+use crate::arrays::DETACH_MIN_BYTES;
 use crate::errors::{to_py, ParameterError};
 use crate::pipeline::PyOdometryPipeline;
-
-/// Chunks at least this long are processed with the GIL released (as FrameDecoder.feed).
-const DETACH_MIN_BYTES: usize = 16 * 1024;
 
 /// JSON-safe: non-finite as None.
 #[inline]

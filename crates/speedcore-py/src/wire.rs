@@ -11,10 +11,8 @@ use speedcore::decoder::{Event, FrameDecoder as Decoder, Samples, Stats};
 use speedcore::encoder::{self, FrameEncoder as Encoder};
 use speedcore::protocol::{NodeStatus, ReceiverStatus, PROTOCOL_VERSION};
 
+use crate::arrays::DETACH_MIN_BYTES;
 use crate::errors::{to_py, FrameError};
-
-/// Chunks at least this long are decoded with the GIL released.
-const DETACH_MIN_BYTES: usize = 16 * 1024;
 
 /// An integer argument that must fit the wire field `T`; FrameError otherwise.
 fn field<T: TryFrom<i64>>(name: &str, value: i64) -> PyResult<T> {
