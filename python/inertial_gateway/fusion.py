@@ -17,12 +17,13 @@ The graph (eq. 15: the MAP estimate maximises the product of the factors):
   and the G chain beside the X chain. Online, the wander rides on the pose instead: each state is one
   ``gtsam.Vector8`` (x, y, theta, g_east, g_north, c_d, c_t, b) so the graph stays one chain (a G chain beside the
   X chain made iSAM2 re-eliminate much of the window: p99 20 ms instead of 2), with the compass offset ``b`` (see
-  Compass) and two more odometry states: the
-  yaw drift of eq. 16 per metre driven ``c_d`` (an uncalibrated difference of the wheel radii: 1 % turns a car
-  by 0.4 deg/m) and per second ``c_t`` (a difference of the rim gyros' biases after their standstill
-  initialisation), random walks with priors ``yaw_drift_*`` / ``gyro_drift_*``; the increment's yaw is
-  corrected by ``c_d D + c_t dt``. With ``gps_wander_state = false``: a `gtsam.PoseTranslationPrior2D` (the
-  GPS error treated as white; the fused track then follows the wander). Whatever the estimator, the mean of the
+  Compass) and two more odometry states: the yaw drift of eq. 16 per metre driven ``c_d`` (an uncalibrated
+  difference of the wheel radii: 1 % turns a car by 0.4 deg/m) and per second ``c_t`` (a difference of the rim
+  gyros' biases after their standstill initialisation), random walks with priors ``yaw_drift_*`` /
+  ``gyro_drift_*``; the increment's yaw is corrected by ``c_d D + c_t dt``. On merged states the GPS and compass
+  factors are linear, so they are C++ factors (`_merged_linear_factor`) and only the odometry factor runs
+  Python. With ``gps_wander_state = false``: a `gtsam.PoseTranslationPrior2D` (the GPS error treated as white;
+  the fused track then follows the wander). Whatever the estimator, the mean of the
   wander over a drive is not observable (a drive of T seconds keeps an offset of order
   ``gps_wander_m / sqrt(T / 2 tau)``), and a causal estimator pays it over the start of a drive.
 - Compass: a `gtsam.CustomFactor` ``wrap(theta(X(k)) + b(B(j)) - z)`` on the rotation, ``B(j)`` a `gtsam.Rot2`
@@ -300,13 +301,17 @@ def _preintegrate(t: F64, x: F64, y: F64, yaw: F64, cfg: FusionConfig, frac: flo
     return gtsam.Pose2(dx, dy, dth), cov
 
 
-def _gps_noise(cfg: FusionConfig, sigma_m: float) -> gtsam.noiseModel.Base:
-    base = gtsam.noiseModel.Isotropic.Sigma(2, sigma_m)
+def _robust(cfg: FusionConfig, base: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
+    """``base`` with the configured M-estimator (``cfg.robust``) on its whitened residual norm."""
     if cfg.robust == "huber":
         return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(1.345), base)
     if cfg.robust == "cauchy":
         return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(2.3849), base)
     return base
+
+
+def _gps_noise(cfg: FusionConfig, sigma_m: float) -> gtsam.noiseModel.Base:
+    return _robust(cfg, gtsam.noiseModel.Isotropic.Sigma(2, sigma_m))
 
 
 def _gps_sigma(cfg: FusionConfig, hdop: float | None) -> float:
@@ -469,32 +474,40 @@ _H_MERGED_HEADING = np.zeros((1, _MERGED_DIM))
 _H_MERGED_HEADING[0, 2] = _H_MERGED_HEADING[0, 7] = 1.0
 
 
-def _merged_gps_factor(cfg: FusionConfig, key: int, st: Any) -> gtsam.CustomFactor:
-    """GPS on a merged state: error = (x, y) + g - z (the white part of the fix error, robust)."""
-    z = st.gps
+def _merged_linear_factor(key: int, h: F64, z: F64, sigma: float,
+                          noise: Callable[[gtsam.noiseModel.Base], gtsam.noiseModel.Base]) -> gtsam.NonlinearFactor:
+    """A measurement ``z = h v + white(sigma)`` that is linear in a merged state ``v`` (the GPS and compass
+    factors), as a C++ factor: `gtsam.PriorFactorVector` on the whole state with the square root information
+    ``h / sigma`` padded to 8 rows of zeros (a Gaussian model need not be full rank), robust through ``noise``.
+    Its error is ``(h v - z) / sigma`` like the CustomFactor it replaces, but no Python runs when iSAM2
+    linearises it: a CustomFactor receives a copy of all the window's values at each evaluation, which made the
+    update time grow with the lag (p50 4 ms at a 300 s lag)."""
+    r = np.zeros((_MERGED_DIM, _MERGED_DIM))
+    r[: len(h)] = h / sigma
+    # a mean m with h m = z: h's rows pick distinct components, the first of which carries z
+    mean = np.zeros(_MERGED_DIM)
+    for row, zi in zip(h, z, strict=True):
+        mean[int(np.flatnonzero(row)[0])] = zi
+    return gtsam.PriorFactorVector(key, mean, noise(gtsam.noiseModel.Gaussian.SqrtInformation(r)))
 
-    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians: list[F64] | None) -> F64:
-        v = values.atVector(this.keys()[0])
-        if jacobians is not None:
-            jacobians[0] = _H_MERGED_GPS
-        return np.array([v[0] + v[3] - z[0], v[1] + v[4] - z[1]])
 
-    return gtsam.CustomFactor(_gps_noise(cfg, _white_sigma(cfg, st.gps_sigma)), [key], error)
+def _merged_gps_factor(cfg: FusionConfig, key: int, st: Any) -> gtsam.NonlinearFactor:
+    """GPS on a merged state: error = ((x, y) + g - z) / sigma_white, robust (`_merged_linear_factor`)."""
+    return _merged_linear_factor(key, _H_MERGED_GPS, st.gps, _white_sigma(cfg, st.gps_sigma),
+                                 lambda base: _robust(cfg, base))
 
 
-def _merged_heading_factor(cfg: FusionConfig, key: int, z: float) -> gtsam.CustomFactor:
-    """`_heading_error` on a merged state, whose compass offset is its last component: error wrap(theta + b - z).
-    A factor on one state: the offset's random walk is in `_merged_between_factor`, so the graph stays a chain
-    and nothing is counted twice (the old online form gave each new offset a prior from the previous offset's
-    marginal while that one stayed tied to its pose: GPS yaw information came back as compass information)."""
-
-    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians: list[F64] | None) -> F64:
-        v = values.atVector(this.keys()[0])
-        if jacobians is not None:
-            jacobians[0] = _H_MERGED_HEADING
-        return np.array([_wrapf(float(v[2]) + float(v[7]) - z)])
-
-    return gtsam.CustomFactor(_heading_noise(cfg), [key], error)
+def _merged_heading_factor(cfg: FusionConfig, key: int, z: float, yaw_plus_offset: float) -> gtsam.NonlinearFactor:
+    """`_heading_error` on a merged state, whose compass offset is its last component: error theta + b - z.
+    The compass yaw ``z`` (any wrap) is unwrapped to the branch nearest ``yaw_plus_offset`` (the current
+    theta + b; both components are continuous, never wrapped), which makes the factor linear
+    (`_merged_linear_factor`). A factor on one state: the offset's random walk is in `_merged_between_factor`,
+    so the graph stays a chain and nothing is counted twice (the old online form gave each new offset a prior
+    from the previous offset's marginal while that one stayed tied to its pose: GPS yaw information came back
+    as compass information)."""
+    z_unwrapped = yaw_plus_offset + _wrapf(z - yaw_plus_offset)
+    return _merged_linear_factor(key, _H_MERGED_HEADING, np.array([z_unwrapped]), math.radians(cfg.heading_sigma_deg),
+                                 _huber)
 
 
 def _heading_error(z: float) -> Callable[[gtsam.CustomFactor, gtsam.Values, list[F64] | None], F64]:
@@ -515,9 +528,13 @@ _H_POSE_THETA = np.array([[0.0, 0.0, 1.0]])
 _H_ONE = np.array([[1.0]])
 
 
-def _heading_noise(cfg: FusionConfig) -> gtsam.noiseModel.Base:
-    base = gtsam.noiseModel.Isotropic.Sigma(1, math.radians(cfg.heading_sigma_deg))
+def _huber(base: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
     return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(1.345), base)
+
+
+def _heading_noise(cfg: FusionConfig) -> gtsam.noiseModel.Base:
+    """Compass noise: ``heading_sigma_deg``, Huber-robust whatever ``cfg.robust`` says."""
+    return _huber(gtsam.noiseModel.Isotropic.Sigma(1, math.radians(cfg.heading_sigma_deg)))
 
 
 def _offset_rw_noise(cfg: FusionConfig, dt: float) -> gtsam.noiseModel.Base:
@@ -920,19 +937,27 @@ class OnlineFusion:
     def _make_smoother(self) -> Any:
         params = gtsam.ISAM2Params()
         params.findUnusedFactorSlots = True  # reuse the slots of marginalised factors: memory stays bounded
-        # Relinearise on rotation only (translation enters the factors linearly): x, y, theta of a pose and the
-        # compass offset. With the default 0.1 on every component, positions moving by 0.1 m re-eliminate the
-        # whole window every relinearisation step (p99 x3).
+        # Relinearise on rotation only: the factors are linear in everything else given theta.
+        # - Pose2 states: the default 0.1 on every component re-eliminated the whole window whenever positions
+        #   moved by 0.1 m (p99 x3).
+        # - Merged states (x, y, theta, wander, drifts, compass offset): positions and the wander enter every
+        #   factor linearly given theta (old positions move by metres as the wander estimate is revised, and a
+        #   1 m threshold re-eliminated the whole window: p99 20 ms instead of 2), the GPS and compass factors are
+        #   linear (`_merged_linear_factor`), so the compass offset needs none either. Theta at 0.1 rad: with
+        #   0.05 (and the offset at 0.05), magnetic disturbances and yaw corrections made iSAM2 relinearise tens
+        #   of states at once and fall back to a batch re-elimination of the window, 10-18 ms, 1-5 % of the
+        #   updates on the simulator's car drives; 0.1 removed them without changing the result (a yaw off by
+        #   0.1 rad moves a 0.2 s odometry increment by ~1 cm to second order).
         thresholds = gtsam.ISAM2ThresholdMap()
-        # Merged states (x, y, theta, wander, drifts, compass offset): relinearise on theta and the offset. Positions and the wander enter every
-        # factor linearly given theta; with the wander state, old positions move by metres as the wander estimate
-        # is revised, and a 1 m threshold then re-linearises (Python factors) and re-eliminates the whole window
-        # (p99 20 ms instead of 2 ms).
-        thresholds.insert(("x", np.array([100.0, 100.0, 0.05, 100.0, 100.0, 1.0, 1.0, 0.05] if self._merged
+        thresholds.insert(("x", np.array([100.0, 100.0, 0.1, 100.0, 100.0, 1.0, 1.0, 100.0] if self._merged
                                          else [1.0, 1.0, 0.05])))
         thresholds.insert(("b", np.array([0.05])))
         thresholds.insert(("g", np.array([10.0, 10.0])))  # the GPS wander enters linearly
         params.setRelinearizeThreshold(thresholds)
+        # Back-substitution stops where the solution changes by less than 1 cm / 0.01 rad (GTSAM's default 0.001):
+        # with the wander state, each fix shifts every position in the window a little, and solving the whole
+        # window at each update made the update time grow with the lag (34 % of it at 300 s).
+        params.setOptimizationParams(gtsam.ISAM2GaussNewtonParams(0.01))
         if self.backend == "isam2":
             return gtsam.ISAM2(params)
         return gtsam.IncrementalFixedLagSmoother(self.cfg.lag_s, params)
@@ -1013,7 +1038,7 @@ class OnlineFusion:
             elif st.status == "init_outlier":
                 self._set_status(st, "init_outlier")
             if merged and st.heading is not None and st.node is not None:
-                graph.add(_merged_heading_factor(cfg, X(st.k), st.heading))
+                graph.add(_merged_heading_factor(cfg, X(st.k), st.heading, est[2] + b0))
                 self._smoother_node = st
         if nodes and not merged:
             # The buffer's compass nodes are summarised into one offset prior at the newest node: a chain of
@@ -1159,7 +1184,7 @@ class OnlineFusion:
         if self.keep_history and self.backend == "fixed_lag":
             self._read_smoothed(st.t - cfg.lag_s)  # the states this update will marginalise
         if self._merged and st.heading is not None and st.node is not None:
-            graph.add(_merged_heading_factor(cfg, X(st.k), st.heading))
+            graph.add(_merged_heading_factor(cfg, X(st.k), st.heading, yaw_pred + b_init))
             self._heading_seen = True
             self._smoother_node = st
         elif st.heading is not None and st.node is not None:

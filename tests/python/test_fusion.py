@@ -28,7 +28,16 @@ import pytest
 
 from inertial_gateway import sim
 from inertial_gateway.config import ConfigError, FilterConfig, FusionConfig, parse_gateway
-from inertial_gateway.fusion import OnlineFusion, _align_2d, calibrate, fuse_batch, fuse_online, reintegrate
+from inertial_gateway.fusion import (
+    OnlineFusion,
+    _align_2d,
+    _merged_gps_factor,
+    _merged_heading_factor,
+    calibrate,
+    fuse_batch,
+    fuse_online,
+    reintegrate,
+)
 from inertial_gateway.gnss import UtmProjector
 from inertial_gateway.pipeline import OdometryBatch, OdometryPipeline
 
@@ -465,6 +474,31 @@ def test_calibration_recovers_a_one_percent_radius_error_hand_made_drive() -> No
     assert plain["diagnostics"]["reinit"] == 0
     e = errors(drv, plain["published_t"], plain["published_x_m"], plain["published_y_m"])
     assert e.max() < 15.0
+
+
+def test_merged_gps_and_compass_factors_are_the_linear_measurements() -> None:
+    """The C++ GPS and compass factors on a merged state (x, y, theta, g_e, g_n, c_d, c_t, b): whitened errors
+    ((x, y) + g - z) / sigma_white and (theta + b - z) / sigma, with z unwrapped next to theta + b, and the
+    linearisation of these measurements (a full-rank 2 and 1 of the 8 components)."""
+    from gtsam.symbol_shorthand import X
+
+    cfg = FusionConfig(gps_wander_state=True, robust="none")
+    v = np.array([10.0, -4.0, math.pi - 0.01, 0.5, -0.25, 1e-3, 2e-4, 0.0])
+    values = gtsam.Values()
+    values.insert(X(0), v)
+    st = SimpleNamespace(gps=np.array([11.0, -3.0]), gps_sigma=5.0)
+    white = math.sqrt(5.0**2 - cfg.gps_wander_m**2)
+    gps = _merged_gps_factor(cfg, X(0), st)
+    expect = np.array([10.0 + 0.5 - 11.0, -4.0 - 0.25 + 3.0]) / white
+    assert gps.error(values) == pytest.approx(0.5 * float(expect @ expect), rel=1e-12)
+    jac = gps.linearize(values).jacobian()[0]
+    assert np.allclose(jac[np.abs(jac).sum(1) > 0], np.array([[1, 0, 0, 1, 0, 0, 0, 0],
+                                                              [0, 1, 0, 0, 1, 0, 0, 0]]) / white)
+    sigma = math.radians(cfg.heading_sigma_deg)
+    # compass -pi + 0.01 (wrapped) against theta + b = pi - 0.01: 0.02 rad apart, not 2 pi - 0.02
+    for z in (-math.pi + 0.01, math.pi + 0.01, -3 * math.pi + 0.01):
+        head = _merged_heading_factor(cfg, X(0), z, v[2] + v[7])
+        assert head.error(values) == pytest.approx(0.5 * (0.02 / sigma) ** 2, rel=1e-6), z
 
 
 def test_chunking_does_not_change_the_result() -> None:
