@@ -144,7 +144,7 @@ class FusionConfig:
     gps_wander_state: bool = False  # a Gauss-Markov GPS wander state (per axis) in the graphs
     gps_wander_m: float = 3.0  # its stationary sigma per axis (m)
     gps_wander_tau_s: float = 60.0  # its correlation time (s)
-    # online (with the wander state): yaw drift states of the odometry, per metre (wheel radius difference) and
+    # online: yaw drift states of the odometry, per metre (wheel radius difference) and
     # per second (gyro bias difference): prior sigma and random walk
     yaw_drift_prior_rad_m: float = 0.02
     yaw_drift_rw_rad_m_rtm: float = 1e-5

@@ -2,42 +2,42 @@
 
 The graph (eq. 15: the MAP estimate maximises the product of the factors):
 
-- ``X(k)``: `gtsam.Pose2` states in a local frame (UTM metres minus the first fix, for conditioning). Online, one
-  state per GPS fix; in paper mode, one state per odometry sample plus one inserted at each fix's timestamp
-  (paper Fig. 5: the odometry increment around the fix is split by linear interpolation of the DR poses).
+- ``X(k)``: `gtsam.Pose2` states in a local frame (UTM metres minus the first fix, for conditioning). In paper
+  mode, one state per odometry sample plus one inserted at each fix's timestamp (paper Fig. 5: the odometry
+  increment around the fix is split by linear interpolation of the DR poses). Online, one state per GPS fix, a
+  merged state (see Online states below).
 - `gtsam.BetweenFactorPose2` between successive states: the increment of the dead-reckoning poses of eq. 16
   (``Pose2.between``). Online, the 100 Hz increments between two fixes are pre-integrated into one factor per fix
   (increment composed, covariance propagated through the adjoints), so the graph grows at GPS rate.
-- GPS at each accepted fix, robust (Huber or Cauchy), in UTM metres minus the origin, with the GPS wander state
-  (``gps_wander_state = true``; off by default, see below): the fix measures position + ``G(k)``, a Point2 GPS wander (slow
-  multipath / atmosphere error) per fix state, a first-order Gauss-Markov chain ``G(k) = phi G(k-1) + w``,
-  ``phi = exp(-dt / gps_wander_tau_s)``, ``var(w) = gps_wander_m^2 (1 - phi^2)`` per axis, stationary prior
-  ``N(0, gps_wander_m^2)`` on the first; the white part of the fix error is then ``sqrt(sigma^2 -
-  gps_wander_m^2)``. Batch graphs: a `gtsam.CustomFactor` ``t(X(k)) + G(k) - z`` (Jacobians ``[R 0]`` and ``I``)
-  and the G chain beside the X chain. Online, the wander rides on the pose instead: each state is one
-  ``gtsam.Vector8`` (x, y, theta, g_east, g_north, c_d, c_t, b) so the graph stays one chain (a G chain beside the
-  X chain made iSAM2 re-eliminate much of the window: p99 20 ms instead of 2), with the compass offset ``b`` (see
-  Compass) and two more odometry states: the yaw drift of eq. 16 per metre driven ``c_d`` (an uncalibrated
-  difference of the wheel radii: 1 % turns a car by 0.4 deg/m) and per second ``c_t`` (a difference of the rim
-  gyros' biases after their standstill initialisation), random walks with priors ``yaw_drift_*`` /
-  ``gyro_drift_*``; the increment's yaw is corrected by ``c_d D + c_t dt``. On merged states the GPS and compass
-  factors are linear, so they are C++ factors (`_merged_linear_factor`) and only the odometry factor runs
-  Python. With ``gps_wander_state = false``: a `gtsam.PoseTranslationPrior2D` (the GPS error treated as white;
-  the fused track then follows the wander). Whatever the estimator, the mean of the
-  wander over a drive is not observable (a drive of T seconds keeps an offset of order
-  ``gps_wander_m / sqrt(T / 2 tau)``), and a causal estimator pays it over the start of a drive.
-- Compass: a `gtsam.CustomFactor` ``wrap(theta(X(k)) + b(B(j)) - z)`` on the rotation, ``B(j)`` a `gtsam.Rot2`
-  compass offset (misalignment, magnetic disturbance: about +43 deg on the real WID drive) at heading nodes (one
-  per ``heading_dt_s``; the compass samples since the previous node are averaged after removing the DR yaw change,
+- GPS at each accepted fix, robust (Huber or Cauchy), in UTM metres minus the origin: a
+  `gtsam.PoseTranslationPrior2D` (the GPS error treated as white; the fused track then follows the wander), or
+  with the GPS wander state (``gps_wander_state = true``; off by default, see Noise) position + ``G(k)``, a
+  Point2 GPS wander (slow multipath / atmosphere error) per fix state, a first-order Gauss-Markov chain
+  ``G(k) = phi G(k-1) + w``, ``phi = exp(-dt / gps_wander_tau_s)``, ``var(w) = gps_wander_m^2 (1 - phi^2)`` per
+  axis, stationary prior ``N(0, gps_wander_m^2)`` on the first; the white part of the fix error is then
+  ``sqrt(sigma^2 - gps_wander_m^2)``. Batch graphs: a `gtsam.CustomFactor` ``t(X(k)) + G(k) - z`` (Jacobians
+  ``[R 0]`` and ``I``) and the G chain beside the X chain. Whatever the estimator, the mean of the wander over a
+  drive is not observable (a drive of T seconds keeps an offset of order ``gps_wander_m / sqrt(T / 2 tau)``),
+  and a causal estimator pays it over the start of a drive.
+- Compass: ``wrap(theta(X(k)) + b(B(j)) - z)`` on the rotation, ``B(j)`` a `gtsam.Rot2` compass offset
+  (misalignment, magnetic disturbance: about +43 deg on the real WID drive) at heading nodes (one per
+  ``heading_dt_s``; the compass samples since the previous node are averaged after removing the DR yaw change,
   with wrapping), random-walking between nodes. The wheels carry the short term, the slowly varying offset
-  absorbs the compass's wander, and GPS motion makes the offset observable. Batch graphs chain the offsets with
-  BetweenFactorRot2. Online with the wander state, the offset is the last component of each merged state: its
-  random walk is in the odometry factor and the compass factor is on one state, so the chain is the graph's one
-  chain. Online without it (Pose2 states), each new offset gets a prior from the previous one's estimate and
-  marginal (the chain marginalised as it goes), because a chain of B variables across updates makes iSAM2
-  re-eliminate the whole window; that counts the GPS yaw information again as compass information (the offset's
-  marginal holds it while that offset stays tied to its pose) and makes the yaw sticky: with the wander state
-  it cost the online smoother 0.47 instead of 0.39 x raw GPS and 9.7 instead of 6.4 m max on husky-loop-3.
+  absorbs the compass's wander, and GPS motion makes the offset observable. Batch graphs: a `gtsam.CustomFactor`
+  on X and B, the offsets chained with BetweenFactorRot2.
+- Online states: each is one ``gtsam.Vector8`` (x, y, theta, g_east, g_north, c_d, c_t, b), so that the graph is
+  one chain whatever is estimated (a G chain beside the X chain made iSAM2 re-eliminate much of the window: p99
+  20 ms instead of 2; a chain of B variables across updates, the whole window). The GPS wander (pinned at zero
+  without the wander state) and the compass offset ride on the pose: their Gauss-Markov and random-walk
+  transitions are in the odometry factor (`_merged_between_factor`), the GPS and compass factors are on one state
+  and linear, so they are C++ factors (`_merged_linear_factor`) and only the odometry factor runs Python. Two more
+  odometry states: the yaw drift of eq. 16 per metre driven ``c_d`` (an uncalibrated difference of the wheel
+  radii: 1 % turns a car by 0.4 deg/m) and per second ``c_t`` (a difference of the rim gyros' biases after their
+  standstill initialisation), random walks with priors ``yaw_drift_*`` / ``gyro_drift_*``; the increment's yaw is
+  corrected by ``c_d D + c_t dt``. (An earlier online form had Pose2 states without the wander state and gave
+  each new offset a prior from the previous offset's estimate and marginal: that counted the GPS yaw information
+  again as compass information and made the yaw sticky; on the real WID drive the merged states give 0.53 / 0.41
+  x raw GPS real time / smoothed against 0.58 / 0.43, and p99 0.9-1.2 ms against 3-3.9 ms on the Husky loops.)
 - Calibration (`calibrate`): a `gtsam.Vector3` ``C = (k_left, k_right, b)`` (radius scales, track width) in the
   GPS-rate graph, each odometry factor a CustomFactor whose measured increment is the eq. 16 re-integration of
   the wheel distances linearised in ``C``; started from a linear estimate from GPS course and displacement.
@@ -50,7 +50,7 @@ Noise (the same model in every mode):
   vehicle on long drives does better with 2 % and ``gps_wander_state`` (the rim-gyro odometry is good to ~0.1 %
   over 30 s once its yaw drift is a state; with 10 % the fused track follows the GPS wander: 0.55-0.62 x raw on
   the simulator's 20-min drives, 0.14-0.54 with the long-drive profile; on the real 2-min WID drive, radius 2.7 %
-  off, the long-drive profile gives 0.37 / 0.48 x raw online smoothed / real time against 0.43 / 0.58 with
+  off, the long-drive profile gives 0.37 / 0.48 x raw online smoothed / real time against 0.41 / 0.53 with
   the defaults, and 0.46 in paper mode against 0.40); plus, in
   quadrature, a random-walk floor so that a still vehicle is not infinitely certain: ``odom_noise_floor_m`` in m/sqrt(s) on x and y, ``odom_noise_floor_rad`` in rad/sqrt(s) on yaw; plus a yaw
   random walk with distance, ``odom_noise_yaw_rad_rtm`` rad/sqrt(m) (10 % of a yaw increment says nothing on a
@@ -402,6 +402,9 @@ def _add_to_tangent(theta: float) -> F64:
 # merged online state (`_MERGED_DIM`): x, y, theta, g_east, g_north, yaw drift per metre (rad/m), yaw drift per
 # second (rad/s), compass offset (rad)
 _MERGED_DIM = 8
+# the wander components of the merged states without the wander state: a prior of 1 mm at zero and a random walk
+# of 1 mm/sqrt(s), so that they stay at zero (an exact constraint would ill-condition iSAM2)
+_PINNED_M = 1e-3
 
 
 def _merged_between_factor(cfg: FusionConfig, ka: int, kb: int, inc: gtsam.Pose2, inc_cov: F64,
@@ -412,9 +415,14 @@ def _merged_between_factor(cfg: FusionConfig, ka: int, kb: int, inc: gtsam.Pose2
     inc_c = inc * (0, 0, -c_d D - c_t dt) (D the signed distance of the interval): an uncalibrated difference of
     the wheel radii turns eq. 16's yaw in proportion to the distance, a difference of the gyro biases in
     proportion to time. Error = (Log(inc_c^-1 (P_a^-1 P_b)), g_b - phi g_a, c_b - c_a, b_b - b_a), covariance
-    blockdiag(inc_cov, var(w) I (`_gm_factor`), random walks of the drifts and of the compass offset)."""
-    phi = _gm_phi(cfg, dt)
-    var_w = cfg.gps_wander_m**2 * max(1.0 - phi * phi, 1e-9)
+    blockdiag(inc_cov, var(w) I (`_gm_factor`), random walks of the drifts and of the compass offset). Without
+    the wander state (`_bias_on` false) the wander components stay pinned at zero (phi 1, var(w) ``_PINNED_M``
+    squared per second)."""
+    if _bias_on(cfg):
+        phi = _gm_phi(cfg, dt)
+        var_w = cfg.gps_wander_m**2 * max(1.0 - phi * phi, 1e-9)
+    else:
+        phi, var_w = 1.0, _PINNED_M**2 * max(dt, 1e-3)
     cov = np.zeros((_MERGED_DIM, _MERGED_DIM))
     cov[:3, :3] = inc_cov
     cov[3, 3] = cov[4, 4] = var_w
@@ -689,8 +697,6 @@ class OnlineFusion:
         self.backend = backend
         self.keep_history = keep_history
         self._odom_frac = odom_noise_frac if odom_noise_frac is not None else cfg.online_odom_noise_frac
-        # with the GPS wander state, each online state is a Vector8 (`_MERGED_DIM`): one chain
-        self._merged = _bias_on(cfg)
         self._drift = np.zeros(2)  # latest yaw drift estimate (rad/m, rad/s) of the merged state
         self.history: list[_State] = []
         self._smooth_ptr = 0
@@ -705,14 +711,13 @@ class OnlineFusion:
         self._k = 0
         self._node = 0
         self._last_node: _State | None = None
-        self._smoother_node: _State | None = None  # newest heading node in the smoother
         self._smoother: Any = None
         self._est: F64 | None = None  # latest state estimate (local x, y, yaw)
         self._cov: F64 | None = None  # its body-frame covariance
         self._est_state: _State | None = None
         self._offset: float | None = None  # latest compass offset estimate (rad)
-        self._offset_state = 0.0  # merged: the offset component of the newest state (not wrapped)
-        self._heading_seen = False  # merged: a compass factor is in the graph (the offset is observable)
+        self._offset_state = 0.0  # the offset component of the newest state (not wrapped)
+        self._heading_seen = False  # a compass factor is in the graph (the offset is observable)
         self._bias = np.zeros(2)  # latest GPS wander estimate (m, local east/north)
         self._prov: tuple[F64, float] | None = None  # provisional filter: position, variance
         self._last_accept_t: float | None = None
@@ -937,22 +942,16 @@ class OnlineFusion:
     def _make_smoother(self) -> Any:
         params = gtsam.ISAM2Params()
         params.findUnusedFactorSlots = True  # reuse the slots of marginalised factors: memory stays bounded
-        # Relinearise on rotation only: the factors are linear in everything else given theta.
-        # - Pose2 states: the default 0.1 on every component re-eliminated the whole window whenever positions
-        #   moved by 0.1 m (p99 x3).
-        # - Merged states (x, y, theta, wander, drifts, compass offset): positions and the wander enter every
-        #   factor linearly given theta (old positions move by metres as the wander estimate is revised, and a
-        #   1 m threshold re-eliminated the whole window: p99 20 ms instead of 2), the GPS and compass factors are
-        #   linear (`_merged_linear_factor`), so the compass offset needs none either. Theta at 0.1 rad: with
-        #   0.05 (and the offset at 0.05), magnetic disturbances and yaw corrections made iSAM2 relinearise tens
-        #   of states at once and fall back to a batch re-elimination of the window, 10-18 ms, 1-5 % of the
-        #   updates on the simulator's car drives; 0.1 removed them without changing the result (a yaw off by
-        #   0.1 rad moves a 0.2 s odometry increment by ~1 cm to second order).
+        # Relinearise on theta only (of x, y, theta, wander, drifts, compass offset): positions and the wander
+        # enter every factor linearly given theta (old positions move by metres as the wander estimate is revised,
+        # and a 1 m threshold re-eliminated the whole window: p99 20 ms instead of 2), and the GPS and compass
+        # factors are linear (`_merged_linear_factor`), so the compass offset needs none either. Theta at 0.1 rad:
+        # with 0.05 (and the offset at 0.05), magnetic disturbances and yaw corrections made iSAM2 relinearise
+        # tens of states at once and fall back to a batch re-elimination of the window, 10-18 ms, 1-5 % of the
+        # updates on the simulator's car drives; 0.1 removed them without changing the result (a yaw off by
+        # 0.1 rad moves a 0.2 s odometry increment by ~1 cm to second order).
         thresholds = gtsam.ISAM2ThresholdMap()
-        thresholds.insert(("x", np.array([100.0, 100.0, 0.1, 100.0, 100.0, 1.0, 1.0, 100.0] if self._merged
-                                         else [1.0, 1.0, 0.05])))
-        thresholds.insert(("b", np.array([0.05])))
-        thresholds.insert(("g", np.array([10.0, 10.0])))  # the GPS wander enters linearly
+        thresholds.insert(("x", np.array([100.0, 100.0, 0.1, 100.0, 100.0, 1.0, 1.0, 100.0])))
         params.setRelinearizeThreshold(thresholds)
         # Back-substitution stops where the solution changes by less than 1 cm / 0.01 rad (GTSAM's default 0.001):
         # with the wander state, each fix shifts every position in the window a little, and solving the whole
@@ -972,7 +971,6 @@ class OnlineFusion:
         """Insert the buffered states (aligned DR as initial values) into a fresh smoother."""
         cfg = self.cfg
         self._smoother = self._make_smoother()
-        self._smoother_node = None
         self._smoother_t0 = self._states[0].t
         c, s = math.cos(theta), math.sin(theta)
         graph = gtsam.NonlinearFactorGraph()
@@ -980,8 +978,6 @@ class OnlineFusion:
         stamps: dict[int, float] = {}
         states = list(self._states)
         first = states[0]
-        bias = _bias_on(cfg)
-        merged = self._merged
         for st in states:
             x, y, yaw = st.dr[0], st.dr[1], st.dr[2]
             st.est = np.array([c * x - s * y + tr[0], s * x + c * y + tr[1], yaw + theta])
@@ -990,62 +986,34 @@ class OnlineFusion:
         offsets = np.array([_wrapf(_heading_of(st) - _est(st)[2]) for st in nodes])
         b0 = _circmean(offsets) if len(nodes) else 0.0
         self._heading_seen = bool(nodes)
-        prev_g: _State | None = None
-        prev_t = first.t
         prev_st = first
         for st in states:
             est = _est(st)
-            if merged:
-                values.insert(X(st.k), np.concatenate((est, np.zeros(4), [b0])))
-            else:
-                values.insert(X(st.k), gtsam.Pose2(*est))
+            values.insert(X(st.k), np.concatenate((est, np.zeros(4), [b0])))
             stamps[X(st.k)] = st.t
-            if bias and not merged and (prev_g is None or st.gnode != prev_g.gnode):
-                # the wander chain (eq. of `_gm_factor`), a stationary prior on its first block
-                values.insert(G(st.gnode), np.zeros(2))
-                stamps[G(st.gnode)] = st.t
-                graph.add(_bias_prior(cfg, st.gnode) if prev_g is None else _gm_factor(
-                    cfg, prev_g.gnode, st.gnode, st.gnode_t - prev_g.gnode_t))
-                prev_g = st
             if st is first:
-                sig = np.array([2.0 * cfg.gps_sigma_m, 2.0 * cfg.gps_sigma_m, max(3.0 * sigma_rot, 0.05)])
-                if merged:
-                    # the compass offset: weak around the buffer's mean (the buffer's compass factors follow),
-                    # or unknown without a compass so far
-                    graph.add(gtsam.PriorFactorVector(X(st.k), np.concatenate((est, np.zeros(4), [b0])),
-                                                      gtsam.noiseModel.Diagonal.Sigmas(np.concatenate(
-                                                          (sig, [cfg.gps_wander_m, cfg.gps_wander_m,
-                                                                 cfg.yaw_drift_prior_rad_m,
-                                                                 cfg.gyro_drift_prior_rad_s,
-                                                                 0.5 if nodes else math.pi])))))
-                else:
-                    graph.add(gtsam.PriorFactorPose2(X(st.k), gtsam.Pose2(*est),
-                                                     gtsam.noiseModel.Diagonal.Sigmas(sig)))
+                # position and yaw from the alignment; the wander's stationary prior (pinned at zero without the
+                # wander state); the drift priors; the compass offset weak around the buffer's mean (the buffer's
+                # compass factors follow), or unknown without a compass so far
+                g_sigma = cfg.gps_wander_m if _bias_on(cfg) else _PINNED_M
+                sig = np.array([2.0 * cfg.gps_sigma_m, 2.0 * cfg.gps_sigma_m, max(3.0 * sigma_rot, 0.05), g_sigma,
+                                g_sigma, cfg.yaw_drift_prior_rad_m, cfg.gyro_drift_prior_rad_s,
+                                0.5 if nodes else math.pi])
+                graph.add(gtsam.PriorFactorVector(X(st.k), np.concatenate((est, np.zeros(4), [b0])),
+                                                  gtsam.noiseModel.Diagonal.Sigmas(sig)))
             else:
                 inc, inc_cov = _increment(st)
-                if merged:
-                    graph.add(_merged_between_factor(cfg, X(st.k - 1), X(st.k), inc, inc_cov, st.t - prev_t,
-                                                     _interval_distance(prev_st, st)))
-                else:
-                    graph.add(gtsam.BetweenFactorPose2(X(st.k - 1), X(st.k), inc,
-                                                       gtsam.noiseModel.Gaussian.Covariance(inc_cov)))
-            prev_t = st.t
+                graph.add(_merged_between_factor(cfg, X(prev_st.k), X(st.k), inc, inc_cov, st.t - prev_st.t,
+                                                 _interval_distance(prev_st, st)))
             prev_st = st
             if st.status == "used":
-                graph.add(_merged_gps_factor(cfg, X(st.k), st) if merged else _gps_factor(cfg, X(st.k), st))
+                graph.add(_merged_gps_factor(cfg, X(st.k), st))
                 self._set_status(st, "used")
                 self._last_accept_t = st.t
             elif st.status == "init_outlier":
                 self._set_status(st, "init_outlier")
-            if merged and st.heading is not None and st.node is not None:
+            if st.heading is not None and st.node is not None:
                 graph.add(_merged_heading_factor(cfg, X(st.k), st.heading, est[2] + b0))
-                self._smoother_node = st
-        if nodes and not merged:
-            # The buffer's compass nodes are summarised into one offset prior at the newest node: a chain of
-            # offsets through the buffer would make the first lag_s of updates re-eliminate the whole window.
-            spread = float(np.sqrt(np.mean(_wrap(offsets - b0) ** 2)))
-            sigma_b = math.sqrt(sigma_rot**2 + spread**2 / len(offsets) + 0.02**2)
-            self._add_heading_factor(graph, values, stamps, nodes[-1], None, b0, prior_sigma=sigma_b)
         if self.keep_history and self.backend == "fixed_lag":
             # read the smoothed estimates of the whole buffer before the smoother marginalises its old part
             self._smoother.setSmootherLag(1e12)
@@ -1060,64 +1028,23 @@ class OnlineFusion:
         self.init_t = states[-1].t
         self._gated_run = 0
 
-    def _add_heading_factor(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, stamps: dict[int, float],
-                            st: _State, prev_node: _State | None, b_guess: float, prior_sigma: float = 0.5) -> None:
-        """Compass factor at ``st`` with its offset variable B(j).
-
-        The previous offset's current estimate and marginal variance, grown by the random walk, become a prior on
-        the new one (without a previous one: ``b_guess`` with ``prior_sigma``): the offset chain is marginalised
-        as it goes (a filter on the offset), so each offset hangs off one pose and the Bayes tree stays a chain.
-        A BetweenFactorRot2 chain of offsets across updates makes iSAM2 re-eliminate the whole window at most
-        marginalisation steps (measured: 22 % of updates, 7-20 ms each). Batch graphs use the chain.
-        """
-        cfg = self.cfg
-        j, z = st.node, st.heading
-        assert j is not None and z is not None
-        values.insert(B(j), gtsam.Rot2(b_guess))
-        stamps[B(j)] = st.t
-        if prev_node is None:
-            graph.add(gtsam.PriorFactorRot2(B(j), gtsam.Rot2(b_guess),
-                                            gtsam.noiseModel.Isotropic.Sigma(1, prior_sigma)))
-        else:
-            sm = self._smoother
-            b_prev = sm.calculateEstimateRot2(B(_node(prev_node))).theta()
-            var_prev = float(np.asarray(sm.marginalCovariance(B(_node(prev_node))))[0, 0])
-            rw = math.radians(cfg.heading_offset_rw_deg_rthz)
-            sigma = math.sqrt(var_prev + rw * rw * max(st.t - prev_node.t, 1e-3))
-            graph.add(gtsam.PriorFactorRot2(B(j), gtsam.Rot2(b_prev), gtsam.noiseModel.Isotropic.Sigma(1, sigma)))
-        graph.add(gtsam.CustomFactor(_heading_noise(cfg), [X(st.k), B(j)], _heading_error(z)))
-        self._smoother_node = st
-
     def _estimate(self, k: int) -> F64:
         """The smoother's estimate x, y, theta of state k."""
-        if self._merged:
-            return np.asarray(self._smoother.calculateEstimateVector(X(k)), dtype=np.float64)[:3].copy()
-        p = self._smoother.calculateEstimatePose2(X(k))
-        return np.array([p.x(), p.y(), p.theta()])
+        return np.asarray(self._smoother.calculateEstimateVector(X(k)), dtype=np.float64)[:3].copy()
 
     def _after_update(self, st: _State) -> None:
         sm = self._smoother
-        if self._merged:
-            v = np.asarray(sm.calculateEstimateVector(X(st.k)), dtype=np.float64)
-            self._est = v[:3].copy()
-            self._bias = v[3:5].copy()
-            self._drift = v[5:7].copy()
-            self._offset_state = float(v[7])
-            if self._heading_seen:
-                self._offset = _wrapf(float(v[7]))
-            t = _add_to_tangent(float(v[2]))  # the pose covariance in the body frame, as Pose2 marginals
-            c5 = np.asarray(sm.marginalCovariance(X(st.k)))
-            self._cov = t @ c5[:3, :3] @ t.T
-        else:
-            self._est = self._estimate(st.k)
-            self._cov = np.asarray(sm.marginalCovariance(X(st.k)))
+        v = np.asarray(sm.calculateEstimateVector(X(st.k)), dtype=np.float64)
+        self._est = v[:3].copy()
+        self._bias = v[3:5].copy()
+        self._drift = v[5:7].copy()
+        self._offset_state = float(v[7])
+        if self._heading_seen:
+            self._offset = _wrapf(float(v[7]))
+        t = _add_to_tangent(float(v[2]))  # the pose covariance in the body frame, as Pose2 marginals
+        self._cov = t @ np.asarray(sm.marginalCovariance(X(st.k)))[:3, :3] @ t.T
         self._est_state = st
         st.est = self._est.copy()
-        if _bias_on(self.cfg) and not self._merged:
-            self._bias = np.asarray(sm.calculateEstimatePoint2(G(st.gnode)), dtype=np.float64)
-        node = self._smoother_node
-        if not self._merged and node is not None and node is st:
-            self._offset = sm.calculateEstimateRot2(B(_node(st))).theta()
 
     def _read_smoothed(self, t_until: float) -> None:
         """Record the fixed-lag smoothed estimate of the states about to leave the window (keep_history only)."""
@@ -1141,11 +1068,9 @@ class OnlineFusion:
         assert prev is not None and self._est is not None and self._cov is not None
         inc, inc_cov = _increment(st)
         dist = _interval_distance(prev, st)
-        pred = _pose(self._est).compose(_drift_corrected(inc, self._drift, st.t - prev.t, dist) if self._merged
-                                        else inc)
+        pred = _pose(self._est).compose(_drift_corrected(inc, self._drift, st.t - prev.t, dist))
         pred_cov = _propagate_cov(self._cov, inc, inc_cov)
-        bias = _bias_on(cfg)
-        b_pred = _gm_phi(cfg, st.t - prev.t) * self._bias if bias else np.zeros(2)
+        b_pred = _gm_phi(cfg, st.t - prev.t) * self._bias if _bias_on(cfg) else np.zeros(2)
         r = st.gps - np.array([pred.x(), pred.y()]) - b_pred
         s = _body_to_world_cov(pred.theta(), pred_cov) + np.eye(2) * st.gps_sigma**2
         d2 = float(r @ np.linalg.solve(s, r))
@@ -1159,23 +1084,14 @@ class OnlineFusion:
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         stamps = {X(st.k): st.t}
-        if self._merged:
-            graph.add(_merged_between_factor(cfg, X(prev.k), X(st.k), inc, inc_cov, st.t - prev.t, dist))
-            yaw_pred = _unwrapped_yaw(self._est, pred)
-            b_init = self._offset_state
-            if st.heading is not None and not self._heading_seen:  # the first compass sample: start there
-                b_init = _wrapf(st.heading - yaw_pred)
-            values.insert(X(st.k), np.array([pred.x(), pred.y(), yaw_pred, *b_pred, *self._drift, b_init]))
-        else:
-            graph.add(gtsam.BetweenFactorPose2(X(prev.k), X(st.k), inc,
-                                               gtsam.noiseModel.Gaussian.Covariance(inc_cov)))
-            values.insert(X(st.k), pred)
-            if bias:
-                values.insert(G(st.gnode), b_pred)
-                stamps[G(st.gnode)] = st.t
-                graph.add(_gm_factor(cfg, prev.gnode, st.gnode, st.gnode_t - prev.gnode_t))
+        graph.add(_merged_between_factor(cfg, X(prev.k), X(st.k), inc, inc_cov, st.t - prev.t, dist))
+        yaw_pred = _unwrapped_yaw(self._est, pred)
+        b_init = self._offset_state
+        if st.heading is not None and not self._heading_seen:  # the first compass sample: start there
+            b_init = _wrapf(st.heading - yaw_pred)
+        values.insert(X(st.k), np.array([pred.x(), pred.y(), yaw_pred, *b_pred, *self._drift, b_init]))
         if accept:
-            graph.add(_merged_gps_factor(cfg, X(st.k), st) if self._merged else _gps_factor(cfg, X(st.k), st))
+            graph.add(_merged_gps_factor(cfg, X(st.k), st))
             self._set_status(st, "used")
             self._last_accept_t = st.t
             self._gated_run = 0
@@ -1183,19 +1099,9 @@ class OnlineFusion:
             self._set_status(st, "gate")
         if self.keep_history and self.backend == "fixed_lag":
             self._read_smoothed(st.t - cfg.lag_s)  # the states this update will marginalise
-        if self._merged and st.heading is not None and st.node is not None:
+        if st.heading is not None and st.node is not None:
             graph.add(_merged_heading_factor(cfg, X(st.k), st.heading, yaw_pred + b_init))
             self._heading_seen = True
-            self._smoother_node = st
-        elif st.heading is not None and st.node is not None:
-            prev_node = self._smoother_node
-            if prev_node is not None and self.backend == "fixed_lag" and prev.t - prev_node.t > 0.9 * cfg.lag_s:
-                prev_node = None  # its offset variable has been marginalised: start a new chain
-            if prev_node is None or self._offset is None:
-                b_guess = _wrapf(st.heading - pred.theta())
-            else:
-                b_guess = self._offset
-            self._add_heading_factor(graph, values, stamps, st, prev_node, b_guess)
         self._update(graph, values, stamps)
         self._after_update(st)
 
@@ -1204,7 +1110,6 @@ class OnlineFusion:
         self.counts["reinit"] += 1
         self.initialised = False
         self._smoother = None
-        self._smoother_node = None
         self._offset = None
         self._offset_state = 0.0
         self._heading_seen = False

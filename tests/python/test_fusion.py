@@ -630,8 +630,9 @@ def test_real_drive_fused_beats_raw_gps(real_drive: Path) -> None:
     # profile gives 0.48 / 0.37 / 0.46 x raw real time / smoothed / paper here)
     online = fuse_online(*args, FusionConfig(), drv.vehicle.track_width_m, gps_fix=gps.fix)
     paper = fuse_batch(*args, FusionConfig(mode="paper"), drv.vehicle.track_width_m, gps_fix=gps.fix)
-    assert rmse(online["published_t"], online["published_x_m"], online["published_y_m"]) < 0.7 * raw
-    assert rmse(online["t"], online["x_m"], online["y_m"]) < 0.5 * raw
+    # measured 0.53 / 0.41 / 0.40 x raw real time / smoothed / paper
+    assert rmse(online["published_t"], online["published_x_m"], online["published_y_m"]) < 0.6 * raw
+    assert rmse(online["t"], online["x_m"], online["y_m"]) < 0.46 * raw
     assert rmse(paper["t"], paper["x_m"], paper["y_m"]) < 0.5 * raw
     # the compass offset (heading - course, about +43 deg here) is found
     assert 35.0 < online["diagnostics"]["compass_offset_deg"] < 55.0
