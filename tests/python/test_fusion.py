@@ -353,15 +353,30 @@ def test_sim_online_max_error(sim_case: SimCase) -> None:
 def test_sim_batch_and_online_agree(sim_case: SimCase) -> None:
     """Batch (paper) vs online on the fix states. Issue #4 asks 0.5 m RMSE: NOT met with the GPS wander state
     (measured 1.0-1.7 m on seeds 1-4). The batch averages the wander over the whole drive; the 30 s-lag smoother
-    cannot, and a longer lag buys little for its cost (60 s: 0.8-1.5 m at twice the update time; no lag at all,
-    the whole drive in the smoother: 0.6-0.7 m on car-2 and husky-3, the rest is the online model's yaw-drift
-    states and causal gating). With a white-GPS model both follow the wander and agree within 0.5 m (see
-    `test_sim_batch_and_online_agree_with_the_default_noise`). Asserted: the measured level with margin and
-    that the difference is the online's excess error (the batch is the better)."""
+    cannot, and a longer lag buys little for its cost (README's lag sweep: 60 s 1.0-1.5 m at p99 1.2 ms, 120 s
+    0.8-1.3 m at p99 2.3-4.5 ms, the whole drive in the smoother 0.4-0.7 m, the rest being the online model's
+    yaw-drift states and causal gating; `test_sim_batch_online_difference_is_the_smoothers_horizon`). With a
+    white-GPS model both follow the wander and agree within 0.5 m (see
+    `test_sim_batch_and_online_agree_with_the_default_noise`). Asserted: the measured level with margin and that
+    the difference is the online's excess error (the batch is the better)."""
     c = sim_case
     d, e_on, e_pa = _batch_online_diff(c, c.paper, c.online)
     assert _rms(d) <= 2.0, _rms(d)
     assert e_pa < e_on and _rms(d) <= 1.2 * math.sqrt(max(e_on**2 - e_pa**2, 0.0)) + 0.5, (_rms(d), e_on, e_pa)
+
+
+def test_sim_batch_online_difference_is_the_smoothers_horizon() -> None:
+    """What separates batch and online with the GPS wander state is the online smoother's horizon: on the same
+    drive a 120 s lag brings the online closer to the batch and to the truth (car-1: 1.69 -> 1.18 m from the
+    batch, 0.46 -> 0.42 x raw; the sweep 30 / 60 / 120 / 300 s / whole drive on four drives is in the README,
+    with the update time it costs)."""
+    c = _sim_case("car", 1)
+    on120 = fuse_online(*c.args(), FusionConfig(**LONG_DRIVE, lag_s=120.0), c.drive.vehicle.track_width_m,
+                        gps_fix=c.drive.gps_fix)
+    d30, e30, _ = _batch_online_diff(c, c.paper, c.online)
+    d120, e120, _ = _batch_online_diff(c, c.paper, on120)
+    assert _rms(d120) <= 0.8 * _rms(d30), (_rms(d120), _rms(d30))
+    assert e120 < e30, (e120, e30)
 
 
 def _batch_online_diff(c: SimCase, pa: dict, on: dict) -> tuple[np.ndarray, float, float]:
