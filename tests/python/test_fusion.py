@@ -543,6 +543,25 @@ def test_chunking_does_not_change_the_result() -> None:
     assert sum(p is not None for p in a) > 0.9 * len(a)
 
 
+def test_persistent_gps_jump_reinitialises_and_follows() -> None:
+    """A jump the odometry does not explain that stays (100 m: a receiver changing datum, the car towed): every
+    fix is gated out, and after ``gate_reset_s`` the smoother restarts from the buffered fixes and follows the
+    new ones (measured: 100 m off for 20 s, then 1-3 m again)."""
+    drv = make_drive(seed=11, duration_s=300.0, still_s=2.0, outlier_rate=0.0)
+    shift, t_jump = np.array([80.0, -60.0]), 250.0
+    drv.gps_en[(drv.gps_t >= t_jump) & (drv.gps_fix > 0)] += shift
+    out = run(drv, FusionConfig())
+    d = out["diagnostics"]
+    assert d["reinit"] >= 1
+    assert d["fixes_used"] + d["fixes_rejected"] == len(drv.gps_t)
+    t = out["published_t"]
+    truth = truth_at(drv, t) + np.where((t >= t_jump)[:, None], shift, 0.0)
+    e = np.hypot(out["published_x_m"] - truth[:, 0], out["published_y_m"] - truth[:, 1])
+    before, after = (t > 120.0) & (t < t_jump), t > t_jump + 30.0
+    assert e[before].max() < 5.0 and e[after].max() < 5.0, (e[before].max(), e[after].max())
+    assert e[(t > t_jump) & (t < t_jump + 5.0)].min() > 50.0  # a single fix does not move it
+
+
 def test_pose_at_propagates_with_odometry(drive: Drive) -> None:
     f = OnlineFusion(FusionConfig(), TRACK_M)
     od = drive.odom
