@@ -42,8 +42,8 @@ sys.path.insert(0, str(ROOT / "python"))
 CHECKPOINTS = (100, 1_000, 10_000, 20_000, 50_000)
 TRACK_M = 1.45
 # --profile: the FusionConfig overrides benchmarked. "long-drive" is the profile for a calibrated vehicle on long
-# drives (config/gateway.example.toml, tests/python/test_fusion.py LONG_DRIVE): one Vector8 state per fix (pose,
-# GPS wander, yaw drifts, compass offset) instead of a Pose2 and a compass offset variable per heading node.
+# drives (config/gateway.example.toml, tests/python/test_fusion.py LONG_DRIVE): tight odometry noise and the GPS
+# wander state (both profiles have one Vector8 state per fix: pose, GPS wander, yaw drifts, compass offset).
 PROFILES: dict[str, dict[str, Any]] = {
     "default": {},
     "long-drive": {"odom_noise_frac": 0.02, "online_odom_noise_frac": 0.02, "odom_noise_yaw_rad_rtm": 0.001,

@@ -54,6 +54,8 @@ def build_parser(command: str | None) -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``inertial-gateway``: parse ``argv`` (default ``sys.argv[1:]``), run the subcommand's
+    ``main_<name>``; returns its exit status (2 without a subcommand, 130 on Ctrl-C)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     command = next((a for a in argv if not a.startswith("-")), None)
     parser = build_parser(command if command in COMMANDS else None)

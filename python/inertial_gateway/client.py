@@ -334,6 +334,7 @@ class Subscription:
                 yield msg
 
     def close(self) -> None:
+        """Undeclare the subscriber (errors ignored: the session may be closed already); queued messages stay."""
         try:
             self._sub.undeclare()
         except Exception as exc:  # noqa: BLE001 - the session may already be closed; nothing left to do
@@ -379,6 +380,7 @@ class GatewayClient:
         return f"{self.prefix}/{suffix.strip('/') or '**'}"
 
     def suffix(self, full_key: str) -> str:
+        """``full_key`` without ``<prefix>/``; a key outside the prefix is returned unchanged."""
         return full_key[len(self.prefix) + 1 :] if full_key.startswith(self.prefix + "/") else full_key
 
     def open_subscription(self, key: str = "**", raw: bool = False) -> Subscription:

@@ -54,7 +54,7 @@ def _port(v: Any) -> str | None:
 
 @dataclass(frozen=True)
 class WheelConfig:
-    """One rim sensor: rolling radius, mounting axis and the node id its radio packets carry."""
+    """One rim sensor ([wheels.left] or [wheels.right]): rolling radius, mounting axis, the node id of its packets."""
 
     radius_m: float = 0.1651
     axle_axis: str = "+z"
@@ -63,23 +63,27 @@ class WheelConfig:
 
     @property
     def effective_radius_m(self) -> float:
+        """Calibrated rolling radius, ``radius_m * radius_scale`` (m): the r of ``v = omega r``."""
         return self.radius_m * self.radius_scale
 
 
 @dataclass(frozen=True)
 class VehicleConfig:
+    """The [vehicle] section (name, track width in m) with its two [wheels.*] sections."""
+
     name: str = "car"
     track_width_m: float = 0.555
     left: WheelConfig = field(default_factory=lambda: WheelConfig(axle_axis="+z", node=0))
     right: WheelConfig = field(default_factory=lambda: WheelConfig(axle_axis="-z", node=1))
 
     def wheel(self, name: str) -> WheelConfig:
+        """The left wheel for ``"left"``, else the right one (the name is not checked)."""
         return self.left if name == "left" else self.right
 
 
 @dataclass(frozen=True)
 class FilterConfig:
-    """Per-wheel estimation (paper section III)."""
+    """The [filter] section: per-wheel estimation (paper section III)."""
 
     kind: str = "kf"  # "kf" (eqs. 4-12) or "rls" (eqs. 13-14)
     gyro: str = "lsm6ds33"  # noise preset: "lsm6ds33" or "l3gd20h"
@@ -96,6 +100,8 @@ class FilterConfig:
 
 @dataclass(frozen=True)
 class SerialPortConfig:
+    """One serial port: the [serial.wheels] (wheel receiver) or [serial.gps] (GPS/INS) section."""
+
     port: str = ""  # empty: not used
     baud: int = 1_000_000
     format: str = "frames"  # "frames" (wheel receiver), "nmea" or "vectornav"
@@ -105,12 +111,15 @@ class SerialPortConfig:
 
 @dataclass(frozen=True)
 class ZenohConfig:
+    """The [zenoh] section: session, key prefix and publication rates."""
+
     prefix: str = ""  # empty: "vehicle/<vehicle.name>"
     mode: str = "peer"
     listen: tuple[str, ...] = ("tcp/0.0.0.0:7447",)
     connect: tuple[str, ...] = ()
     multicast_scouting: bool = True
-    config_file: str = ""  # a Zenoh JSON5 config file; the keys above override it when set
+    # a Zenoh JSON5 config file; the keys above override it where they differ from their defaults
+    config_file: str = ""
     drop_wait_us: int = 200  # Zenoh waits this long on a full queue before dropping (Zenoh's default: 1000)
     express: bool = False  # send each message at once instead of batching (lower latency, more packets)
     pose_rate_hz: float = 20.0  # fused pose propagated with odometry between GPS fixes, published at this rate
@@ -118,12 +127,13 @@ class ZenohConfig:
     diagnostics_period_s: float = 1.0
 
     def key_prefix(self, vehicle_name: str) -> str:
+        """Prefix of every published key: ``prefix``, or ``vehicle/<vehicle_name>`` when it is empty."""
         return self.prefix or f"vehicle/{vehicle_name}"
 
 
 @dataclass(frozen=True)
 class FusionConfig:
-    """GTSAM fusion (paper section IV)."""
+    """The [fusion] section: GTSAM fusion (paper section IV)."""
 
     mode: str = "online"  # "online" (fixed-lag smoother) or "paper" (batch Gauss-Newton)
     odom_noise_frac: float = 0.10  # of the increment (paper section IV)
@@ -140,7 +150,7 @@ class FusionConfig:
     calibrate: bool = False
     # odometry noise of the online (GPS-rate) graph: fraction of the increment
     online_odom_noise_frac: float = 0.10
-    odom_noise_yaw_rad_rtm: float = 0.01  # yaw random walk per sqrt(metre) driven (slip, gyro bias drift)
+    odom_noise_yaw_rad_rtm: float = 0.01  # yaw random walk per sqrt(metre) driven (slip, radius difference)
     gps_wander_state: bool = False  # a Gauss-Markov GPS wander state (per axis) in the graphs
     gps_wander_m: float = 3.0  # its stationary sigma per axis (m)
     gps_wander_tau_s: float = 60.0  # its correlation time (s)
@@ -150,7 +160,7 @@ class FusionConfig:
     yaw_drift_rw_rad_m_rtm: float = 1e-5
     gyro_drift_prior_rad_s: float = 0.005
     gyro_drift_rw_rad_s_rts: float = 5e-5
-    heading_dt_s: float = 1.0  # one compass factor and offset variable per this many seconds
+    heading_dt_s: float = 1.0  # one compass factor per this many seconds (batch graphs: and an offset variable)
     heading_offset_rw_deg_rthz: float = 0.2  # random walk of the compass offset (deg/sqrt(s))
     init_yaw_sigma_rad: float = 0.05  # start the smoother once the alignment gives yaw to this sigma
     init_buffer_s: float = 120.0  # fixes kept for the (re-)initialisation alignment
@@ -162,6 +172,8 @@ class FusionConfig:
 
 @dataclass(frozen=True)
 class RecordConfig:
+    """The [record] section: MCAP recording of the raw input and the outputs."""
+
     enabled: bool = True
     dir: str = "recordings"
     chunk_s: float = 1.0
@@ -169,6 +181,8 @@ class RecordConfig:
 
 @dataclass(frozen=True)
 class GatewayConfig:
+    """All of gateway.toml: one field per section, [logging] level as ``log_level``; ``source`` names the file."""
+
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
     filter: FilterConfig = field(default_factory=FilterConfig)
     wheels_serial: SerialPortConfig = field(default_factory=SerialPortConfig)

@@ -593,6 +593,7 @@ class SerialReader(threading.Thread):
         }
 
     def run(self) -> None:
+        """Thread body: open the port, read until it fails, reopen with backoff; returns once ``stop`` is set."""
         import serial
 
         name_os_thread(self.name)
@@ -699,9 +700,11 @@ class RecordingWriter(threading.Thread):
         self.max_batch = 0
 
     def raw(self, channel: str, t_host: float, data: bytes) -> None:
+        """Queue bytes of ``channel`` read at host time ``t_host`` (s); channel `TICK_CHANNEL` is written as a tick."""
         self._items.append(("raw", channel, t_host, data))
 
     def output_json(self, key: str, t_host: float, data: bytes) -> None:
+        """Queue a payload of ``key`` at host time ``t_host`` (s), already serialised by `dumps_payload`."""
         self._items.append(("output", key, t_host, data))
 
     def _drain(self) -> None:
@@ -725,6 +728,7 @@ class RecordingWriter(threading.Thread):
                     log.error("recording write failed", extra={"path": str(self.path), "error": repr(exc)})
 
     def run(self) -> None:
+        """Thread body: write the queue every `POLL_S` until `close`, then the rest, then close the file."""
         name_os_thread(self.name)
         while not self._done.wait(self.POLL_S):
             self._drain()
@@ -737,6 +741,7 @@ class RecordingWriter(threading.Thread):
         self.join(timeout=30.0)
 
     def state(self) -> dict[str, Any]:
+        """The recorder's counters plus records written, write errors, items pending and the largest batch."""
         return {
             **self.recorder.stats(),
             "records": self.records,
@@ -896,6 +901,9 @@ class Daemon:
         ]
         for channel, port, stages in ports:
             if not port.port:
+                if channel == WHEEL_CHANNEL:
+                    log.warning("no wheel receiver configured ([serial.wheels] port is empty): no wheel speeds or "
+                                "odometry will be published")
                 continue
 
             def on_bytes(t_host: float, data: bytes, channel: str = channel, stages: Any = stages) -> None:

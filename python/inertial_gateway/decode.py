@@ -176,6 +176,7 @@ def decode_gnss(
 
 
 def add_decode_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``inertial-gateway decode``: the file, ``--format``, ``--vehicle``, ``--date``, output filters."""
     parser.add_argument("file", help="raw capture or log file ('-' for standard input)")
     parser.add_argument("--format", "-f", choices=("frames", "nmea", "vectornav"), default="frames")
     parser.add_argument("--vehicle", help="vehicle.toml for the node -> wheel names (default: node 0 left, 1 right)")
@@ -191,6 +192,10 @@ class _Null:
 
 
 def main_decode(args: argparse.Namespace) -> int:
+    """``inertial-gateway decode``: the file as JSON lines, then the summary line (see the module docstring).
+
+    Returns 0 (also when the reader of the output goes away), 2 on a bad argument or an unreadable file.
+    """
     from .config import ConfigError, load_vehicle
 
     date = None

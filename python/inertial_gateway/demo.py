@@ -40,11 +40,14 @@ PY = sys.executable
 
 @dataclass
 class Child:
+    """A process the demo started: its name, its `subprocess.Popen` and the log file its output goes to."""
+
     name: str
     proc: subprocess.Popen[bytes]
     log: Path
 
     def running(self) -> bool:
+        """True while the process has not exited."""
         return self.proc.poll() is None
 
     def stop(self, grace_s: float = 10.0) -> int | None:
@@ -177,12 +180,17 @@ class TruthMonitor:
 
     @classmethod
     def from_drive(cls, drive_dir: Path, t0_host: float) -> TruthMonitor:
+        """Load ``drive_dir/truth.csv`` (and its yaw unwrapped); ``t0_host`` is the host time of drive time 0 (s)."""
         data = np.genfromtxt(drive_dir / "truth.csv", delimiter=",", names=True)
         truth = {name: np.asarray(data[name], dtype=float) for name in data.dtype.names or ()}
         truth["yaw_unwrapped"] = np.unwrap(truth["yaw"])
         return cls(truth, t0_host)
 
     def at(self, t_host: float) -> dict[str, float] | None:
+        """Truth interpolated at host time ``t_host``: x, y (m), yaw_unwrapped (rad), v_left, v_right (m/s).
+
+        None outside the drive's time span.
+        """
         t = t_host - self.t0_host
         tt = self.truth["t"]
         if not tt[0] <= t <= tt[-1]:
@@ -198,6 +206,7 @@ class TruthMonitor:
         self._thread.start()
 
     def stop(self) -> None:
+        """Stop the draining thread and close the subscription; nothing to do if `start` was not called."""
         if getattr(self, "_thread", None) is not None:
             self._stop.set()
             self._thread.join(timeout=2.0)
@@ -242,6 +251,7 @@ class TruthMonitor:
                 self.latest[key] = (err, yaw_err)
 
     def line(self, t_host: float) -> str:
+        """Status line at host time ``t_host``: latest wheel speeds beside truth, odometry and pose errors (m, deg)."""
         with self.lock:
             parts = [f"t={t_host - self.t0_host:6.1f} s"]
             for wheel in ("left", "right"):
@@ -260,6 +270,9 @@ class TruthMonitor:
             return " | ".join(parts)
 
     def summary(self) -> dict[str, Any]:
+        """Absolute errors against truth per output (n, rms, max, last; None without messages), message counts per
+        key and the first 10 comparison errors."""
+
         def stats(values: list[float]) -> dict[str, float] | None:
             if not values:
                 return None
@@ -296,6 +309,7 @@ def _wait_json(path: Path, key: str, child: Child, timeout: float) -> dict[str, 
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The demo's command line: duration, scenario, seed, gyro rate, GPS format, Zenoh port, output and skips."""
     p = argparse.ArgumentParser(prog="python -m inertial_gateway.demo", description=__doc__.splitlines()[0])
     p.add_argument("--duration", type=float, default=60.0, help="seconds of live drive (default 60)")
     p.add_argument("--scenario", default="car", help="simulator scenario (car, husky-loop, short)")
@@ -310,6 +324,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the demo (see the module docstring); returns 0, or 1 when a child exited early or did not announce
+    its ports in time."""
     args = build_parser().parse_args(argv)
     out = Path(args.out or f"out/demo-{time.strftime('%Y%m%d-%H%M%S')}").resolve()
     out.mkdir(parents=True, exist_ok=True)

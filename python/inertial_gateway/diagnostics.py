@@ -120,6 +120,7 @@ class JsonFormatter(logging.Formatter):
     """One JSON object per line: ``t`` (UTC POSIX s), ``level``, ``logger``, ``msg`` and every ``extra`` field."""
 
     def format(self, record: logging.LogRecord) -> str:
+        """The record as one JSON line (an exception's traceback under ``exc``)."""
         out: dict[str, Any] = {
             "t": round(record.created, 6),
             "level": record.levelname.lower(),
@@ -141,6 +142,7 @@ class TextFormatter(logging.Formatter):
         super().__init__("%(asctime)s %(levelname)s %(name)s: %(message)s")
 
     def format(self, record: logging.LogRecord) -> str:
+        """The standard line followed by the record's ``extra`` fields as ``key=value``."""
         base = super().format(record)
         extra = [f"{k}={v}" for k, v in vars(record).items() if k not in _RESERVED and not k.startswith("_")]
         return base + (" " + " ".join(extra) if extra else "")

@@ -115,6 +115,7 @@ class TruthData:
     v_right_m_s: F64
 
     def path_length_m(self) -> float:
+        """Length of the truth track: the summed distances between successive points (m)."""
         return float(np.hypot(np.diff(self.x_m), np.diff(self.y_m)).sum())
 
 

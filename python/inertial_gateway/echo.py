@@ -51,6 +51,7 @@ def _table(latest: dict[str, tuple[float, dict[str, Any]]], counts: dict[str, in
 
 
 def add_echo_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``inertial-gateway echo``: the key, the Zenoh session, the output style, ``--state``, when to stop."""
     parser.add_argument("key", nargs="?", default="**", help="key under the prefix, wildcards allowed (default **)")
     parser.add_argument("--connect", "-e", action="append", help="Zenoh endpoint of the gateway, e.g. tcp/car:7447")
     parser.add_argument("--listen", "-l", action="append", help="Zenoh endpoint to listen on")
@@ -69,6 +70,10 @@ def add_echo_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main_echo(args: argparse.Namespace) -> int:
+    """``inertial-gateway echo``: print the messages under ``<prefix>/<key>``, or with ``--state`` the state reply.
+
+    Returns 1 when ``--count`` messages did not arrive within ``--duration`` or no state reply came, else 0.
+    """
     client = GatewayClient(
         connect=args.connect,
         prefix=args.prefix,

@@ -19,12 +19,13 @@ The graph (eq. 15: the MAP estimate maximises the product of the factors):
   ``[R 0]`` and ``I``) and the G chain beside the X chain. Whatever the estimator, the mean of the wander over a
   drive is not observable (a drive of T seconds keeps an offset of order ``gps_wander_m / sqrt(T / 2 tau)``),
   and a causal estimator pays it over the start of a drive.
-- Compass: ``wrap(theta(X(k)) + b(B(j)) - z)`` on the rotation, ``B(j)`` a `gtsam.Rot2` compass offset
-  (misalignment, magnetic disturbance: about +43 deg on the real WID drive) at heading nodes (one per
-  ``heading_dt_s``; the compass samples since the previous node are averaged after removing the DR yaw change,
-  with wrapping), random-walking between nodes. The wheels carry the short term, the slowly varying offset
-  absorbs the compass's wander, and GPS motion makes the offset observable. Batch graphs: a `gtsam.CustomFactor`
-  on X and B, the offsets chained with BetweenFactorRot2.
+- Compass: ``wrap(theta + b - z)`` on the rotation at heading nodes (one per ``heading_dt_s``; the compass
+  samples since the previous node are averaged after removing the DR yaw change, with wrapping), ``b`` the
+  compass offset (misalignment, magnetic disturbance: about +43 deg on the real WID drive), a random walk. The
+  wheels carry the short term, the slowly varying offset absorbs the compass's wander, and GPS motion makes the
+  offset observable. Batch graphs (paper, calibration): a `gtsam.CustomFactor` on X(k) and a `gtsam.Rot2` offset
+  B(j) per node, the offsets chained with BetweenFactorRot2. Online: ``b`` is a component of each merged state
+  (below), random-walking between fix states, and the compass factor is linear on one state.
 - Online states: each is one ``gtsam.Vector8`` (x, y, theta, g_east, g_north, c_d, c_t, b), so that the graph is
   one chain whatever is estimated (a G chain beside the X chain made iSAM2 re-eliminate much of the window: p99
   20 ms instead of 2; a chain of B variables across updates, the whole window). The GPS wander (pinned at zero
@@ -48,7 +49,7 @@ Noise (the same model in every mode):
   its absolute value (``online_odom_noise_frac`` in the GPS-rate graph of `OnlineFusion`). The defaults are the
   paper's 10 % with the GPS error taken as white, right for an uncalibrated vehicle and short drives; a calibrated
   vehicle on long drives does better with 2 % and ``gps_wander_state`` (the rim-gyro odometry is good to ~0.1 %
-  over 30 s once its yaw drift is a state; with 10 % the fused track follows the GPS wander: 0.55-0.62 x raw on
+  over 30 s once its yaw drift is a state; with 10 % the fused track follows the GPS wander: 0.54-0.62 x raw on
   the simulator's 20-min drives, 0.14-0.54 with the long-drive profile; on the real 2-min WID drive, radius 2.7 %
   off, the long-drive profile gives 0.37 / 0.48 x raw online smoothed / real time against 0.41 / 0.53 with
   the defaults, and 0.46 in paper mode against 0.40); plus, in
@@ -67,9 +68,10 @@ Accuracy on the simulator's long drives with the long-drive profile (tests/pytho
 km, and the Husky loop x8, 2 km, 22-23 min each, seeds 1-4; GPS 1.5 m white + 3 m / 60 s wander per axis + 15-50 m
 outliers): the paper batch graph 0.14-0.48 x raw GPS RMSE, max error 1.8-7.0 m (the oracle, perfect odometry
 fitted to the fixes: 0.10-0.25); the online fixed-lag smoother 0.28-0.54 (0.5 missed on car-2 only: the whole
-drive smoothed in the online graph gives 0.50 there), max 4.3-8.0 m, and real time 0.31-0.59, max 5.3-11 m,
+drive smoothed in the online graph gives 0.51 there), max 4.3-8.0 m, and real time 0.31-0.59, max 5.3-11 m,
 much of their excess in the first minutes (the yaw from the first 100 m of wandering fixes); batch and online
-differ by 1.0-1.7 m RMSE (a 60 s lag: 0.8-1.5 m at twice the update time; no lag, the whole drive: 0.6-0.7 m).
+differ by 1.0-1.7 m RMSE (README's lag sweep: 60 s 1.0-1.5 m at 1.3x the update time, 120 s 0.8-1.3 m at 2x;
+no lag, the whole drive: 0.4-0.7 m).
 
 Online (`OnlineFusion`): GTSAM's `IncrementalFixedLagSmoother` (iSAM2 with marginalisation), lag ``lag_s`` (30 s):
 variables older than the lag are marginalised, so cost and memory per update stay bounded over a drive of any

@@ -116,6 +116,7 @@ class GnssFix:
         return self.fix_quality > 0 and self.lat_deg is not None and self.lon_deg is not None
 
     def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: ``kind="fix"`` plus every field."""
         return {"kind": "fix", **asdict(self)}
 
 
@@ -128,6 +129,7 @@ class Heading:
     t_utc_s: float | None = None  # only where the sentence carries time (VNINS)
 
     def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: ``kind="heading"`` plus every field."""
         return {"kind": "heading", **asdict(self)}
 
 
@@ -643,6 +645,7 @@ class UtmProjector:
 
     @property
     def is_set(self) -> bool:
+        """True once the zone is chosen (given to the constructor, or at the first `to_utm`)."""
         return self._zone is not None
 
     def describe(self) -> str:

@@ -98,10 +98,12 @@ class SpeedBatch:
 
     @classmethod
     def empty(cls, wheel: str) -> SpeedBatch:
+        """A batch of no outputs for ``wheel``."""
         return cls(wheel, _empty(), _empty(), _empty(), _empty())
 
     @classmethod
     def concat(cls, wheel: str, batches: list[SpeedBatch]) -> SpeedBatch:
+        """``batches`` joined in order, labelled ``wheel``; no batches: `empty`."""
         if not batches:
             return cls.empty(wheel)
         return cls(wheel, *(np.concatenate([getattr(b, f) for b in batches]) for f in _SPEED_FIELDS))
@@ -128,15 +130,18 @@ class OdometryBatch:
 
     @classmethod
     def empty(cls) -> OdometryBatch:
+        """A batch of no rows."""
         return cls(*(_empty() for _ in range(8)))
 
     @classmethod
     def concat(cls, batches: list[OdometryBatch]) -> OdometryBatch:
+        """``batches`` joined in order; no batches: `empty`."""
         if not batches:
             return cls.empty()
         return cls(*(np.concatenate([getattr(b, f.name) for b in batches]) for f in fields(cls)))
 
     def slice(self, start: int, stop: int) -> OdometryBatch:
+        """Rows ``start:stop`` of every column (numpy views, not copies)."""
         return OdometryBatch(*(getattr(self, f.name)[start:stop] for f in fields(self)))
 
 
@@ -149,6 +154,7 @@ class OdometryOutput:
 
     @classmethod
     def concat(cls, outputs: list[OdometryOutput]) -> OdometryOutput:
+        """``outputs`` joined in order, per wheel and for the odometry; each must hold both wheels' speeds."""
         speeds = {w: SpeedBatch.concat(w, [o.speeds[w] for o in outputs]) for w in WHEEL_NAMES}
         return cls(speeds, OdometryBatch.concat([o.odom for o in outputs]))
 

@@ -90,7 +90,8 @@ def canonical(payload: Any) -> str:
 
 
 # Values in the core's outputs that measure wall-clock time (not a function of the inputs), left out of
-# `replay --check` unless --strict: the fusion's update timings inside the diagnostics payload.
+# `replay --check` unless --strict: the fusion's update timings inside the diagnostics payload. The core no longer
+# records them (`GatewayCore._fusion_diagnostics`); older recordings carry them.
 DEFAULT_IGNORE = ("diagnostics:pose.fusion.update_ms", "diagnostics:pose.fusion.init_update_ms")
 
 
@@ -600,6 +601,7 @@ def export_drive(
 
 
 def add_export_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``inertial-gateway export``: the recording, ``--out``, a vehicle override, ``--gps-format``."""
     parser.add_argument("recording", help="MCAP recording (a kill -9 truncated one is fine)")
     parser.add_argument("--out", "-o", required=True, help="output drive folder (interchange layout)")
     group = parser.add_mutually_exclusive_group()
@@ -609,6 +611,10 @@ def add_export_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main_export(args: argparse.Namespace) -> int:
+    """``inertial-gateway export``: write the recording as a drive folder (`export_drive`) and print its summary.
+
+    Returns 0, or 2 on a bad configuration or a missing recording.
+    """
     from .config import ConfigError
 
     try:
@@ -751,6 +757,7 @@ def replay(
 
 
 def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``inertial-gateway replay``: pacing, ``--check`` with its ignores, ``--publish`` over Zenoh."""
     parser.add_argument("recording", help="MCAP recording")
     parser.add_argument("--config", "-c", help="gateway.toml (default: the configuration stored in the recording)")
     parser.add_argument("--realtime", action="store_true", help="pace the inputs by their recorded host times")
@@ -777,6 +784,10 @@ def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main_replay(args: argparse.Namespace) -> int:
+    """``inertial-gateway replay``: run the recording through `replay` and print the report (``--json``: as JSON).
+
+    Returns 0; 1 if ``--check`` found a difference; 2 on a bad configuration or a missing recording.
+    """
     from .config import ConfigError
 
     if not Path(args.recording).is_file():
@@ -838,6 +849,7 @@ def main_replay(args: argparse.Namespace) -> int:
 
 
 def add_record_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``inertial-gateway record``: ``--config``, ``--out`` and ``--chunk-s``."""
     parser.add_argument("--config", "-c", required=True, help="gateway.toml")
     parser.add_argument("--out", "-o", required=True, help="MCAP file to record into")
     parser.add_argument("--chunk-s", type=float, help="close a chunk at least this often (default: [record] chunk_s)")

@@ -96,6 +96,7 @@ class PtyPort:
             del self.queue[:n]
 
     def close(self) -> None:
+        """Close the master end (errors ignored); a reader of the slave then sees a disconnect."""
         try:
             os.close(self.master_fd)
         except OSError:
@@ -308,6 +309,9 @@ def gps_schedule(drive: Drive, gps_format: str) -> Iterator[tuple[float, bytes]]
 
 @dataclass
 class PlayStats:
+    """Counters of one real-time playback: frames and GPS messages sent, lost on the simulated radio or dropped at a
+    full pty queue, bytes written, drive seconds played and the worst lateness."""
+
     wheel_frames: int = 0
     wheel_frames_lost_radio: int = 0
     wheel_frames_dropped_serial: int = 0

@@ -192,6 +192,8 @@ class Stand:
 
 @dataclass(frozen=True)
 class Straight:
+    """A straight of ``length_m`` driven at ``speed_m_s``."""
+
     length_m: float
     speed_m_s: float
 
@@ -210,6 +212,8 @@ Segment = Stand | Straight | Turn
 
 @dataclass(frozen=True)
 class Scenario:
+    """A simulated drive: the vehicle, its segments in order, start pose and the sensor, radio and GNSS models."""
+
     name: str
     description: str
     vehicle: VehicleModel
@@ -347,6 +351,9 @@ def scaled(scenario: Scenario, duration_scale: float) -> Scenario:
 
 @dataclass(frozen=True)
 class GyroNoiseNumbers:
+    """A gyro preset's noise: density (deg/s/sqrt(Hz)), bias instability (deg/s), rate random walk
+    (deg/s/sqrt(s)) and the white-noise variance per sample at the simulated rate ((rad/s)^2)."""
+
     noise_density_dps_rthz: float
     bias_instability_dps: float
     rate_random_walk_dps_per_s_rthz: float
@@ -557,6 +564,10 @@ class Kinematics:
     track_width_m: float
 
     def at(self, t: F64) -> dict[str, F64]:
+        """The vehicle at drive times ``t`` (s), interpolated: arc length ``s`` (m), ``v`` (m/s), ``a`` (m/s^2),
+        curvature ``kappa`` (1/m) and ``dkappa`` (its derivative along the path, 1/m^2), heading ``psi`` (rad,
+        relative to the start), ``x``, ``y`` (m, local frame), yaw rate ``wz`` (rad/s) and its rate ``dwz`` (rad/s^2).
+        """
         m, p = self.motion, self.path
         s = np.interp(t, m.t, m.s)
         v = np.interp(t, m.t, m.v)

@@ -1,7 +1,9 @@
 """inertial_gateway.speedcore: the Rust hot path (wire protocol, streaming decoder, estimators).
 
 Everything here is implemented in `crates/speedcore` (pure Rust) and bound by `crates/speedcore-py`.
-Units are SI: rad/s, m/s^2, m, s. Batch calls take and return numpy float64 arrays and release the GIL.
+Units are SI: rad/s, m/s^2, m, s. Batch calls take and return numpy float64 arrays. The estimator batch calls
+release the GIL from 4096 samples up and the decoder from 16 KiB; `axle_rate`, `preintegrate`, `step_noise` and
+`DrContinuity.process` keep it.
 """
 
 from typing import Any, TypeAlias
@@ -318,7 +320,8 @@ class DeadReckoning:
 
 PIPELINE_CONSTANTS: dict[str, float]
 """The rules' constants (GAP_BRIDGE_S, SILENT_WHEEL_S, STANDSTILL_START_S, STILL_END_GUARD_S,
-INITIAL_BIAS_MAX_RAD_S, RLS_REFERENCE_RATE_HZ, GAP_FACTOR, WINDOW_SPAN_FACTOR, QUANT_RAD_S, MAX_LISTED)."""
+INITIAL_BIAS_MAX_RAD_S, RLS_REFERENCE_RATE_HZ, GAP_FACTOR, WINDOW_SPAN_FACTOR, QUANT_RAD_S, MAX_LISTED,
+MAX_HELD_GAP_S, MAX_ABS_TIME_S)."""
 
 class WheelPipeline:
     """One wheel's streaming estimation (see pipeline.py steps 1-5).

@@ -311,7 +311,7 @@ def test_sim_paper_rmse_half_of_raw_gps_and_within_8_m(sim_case: SimCase) -> Non
 
 def test_sim_online_rmse(sim_case: SimCase) -> None:
     """The online fixed-lag smoother (30 s lag) on the same drives. Issue #4's 0.5 x raw is met on 7 of the 8
-    drives of seeds 1-4 (0.28-0.46), NOT on car-2 (0.537): there even the online graph smoothed over the whole
+    drives of seeds 1-4 (0.28-0.46), NOT on car-2 (0.536): there even the online graph smoothed over the whole
     drive (no lag) gives 0.50-0.51 and the batch 0.48; the slow GPS wander (3 m, 60 s) of that drive's last
     eight minutes stays in every estimate. Asserted: the measured level with margin (smoothed <= 0.56, real time,
     what the daemon publishes, <= 0.62 x raw; measured 0.31-0.54 and 0.31-0.59 on seeds 1-4)."""

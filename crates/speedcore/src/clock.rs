@@ -77,7 +77,9 @@ pub struct ClockState {
     pub bins: usize,
     /// Largest arrival above the line since the last refit (the latency jitter seen), s.
     pub jitter_s: f64,
+    /// (host, node) pairs fed so far.
     pub pairs: u64,
+    /// Restarts of the estimate (a pair more than `reset_threshold_s` off the line or back in node time).
     pub resets: u64,
 }
 
@@ -130,6 +132,7 @@ impl ClockSync {
         })
     }
 
+    /// The parameters given to [`ClockSync::new`].
     pub fn settings(&self) -> &ClockSettings {
         &self.settings
     }
@@ -357,6 +360,7 @@ pub struct MonotonicClamp {
 }
 
 impl MonotonicClamp {
+    /// A clamp with minimum step `min_step_s` (s, >= 0, not checked here; 0: non-decreasing only).
     pub fn new(min_step_s: f64) -> Self {
         Self {
             min_step_s,
@@ -366,6 +370,7 @@ impl MonotonicClamp {
         }
     }
 
+    /// Smallest increase between successive mapped times, s.
     pub fn min_step_s(&self) -> f64 {
         self.min_step_s
     }
@@ -427,11 +432,14 @@ impl MonotonicClamp {
 /// A [`ClockSync`] with a [`MonotonicClamp`]: one source's node times onto host time, never going back.
 #[derive(Debug, Clone)]
 pub struct MonotonicMapper {
+    /// The offset-and-drift estimate of the source's clock.
     pub sync: ClockSync,
+    /// Keeps the mapped times increasing; forgets the order when `sync` restarts.
     pub clamp: MonotonicClamp,
 }
 
 impl MonotonicMapper {
+    /// Checks `settings` as [`ClockSync::new`] does; `min_step_s` as in [`MonotonicClamp::new`].
     pub fn new(settings: ClockSettings, min_step_s: f64) -> Result<Self> {
         Ok(Self {
             sync: ClockSync::new(settings)?,

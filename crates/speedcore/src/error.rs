@@ -22,4 +22,5 @@ impl fmt::Display for Error {
 
 impl std::error::Error for Error {}
 
+/// The result of every fallible speedcore call.
 pub type Result<T> = std::result::Result<T, Error>;

@@ -15,11 +15,17 @@ use crate::noise::{finite, positive, same_len};
 /// Which signed sensor axis is the axle (forward rolling positive).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum AxleAxis {
+    /// `+x`: the sensor's x axis.
     PlusX,
+    /// `-x`: the sensor's x axis, sign flipped.
     MinusX,
+    /// `+y`: the sensor's y axis.
     PlusY,
+    /// `-y`: the sensor's y axis, sign flipped.
     MinusY,
+    /// `+z`: the sensor's z axis.
     PlusZ,
+    /// `-z`: the sensor's z axis, sign flipped.
     MinusZ,
 }
 

@@ -78,15 +78,22 @@ pub const MAX_ABS_TIME_S: f64 = 1e11;
 /// Which rate filter a wheel runs.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum RateFilterKind {
-    /// The steady-state Kalman filter of eqs. 4-12; `q_omega` None: the library default bandwidth.
-    Kalman { q_omega: Option<f64> },
-    /// RLS with forgetting (eqs. 13-14); the factor is per sample at [`RLS_REFERENCE_RATE_HZ`].
-    Rls { forgetting_at_reference: f64 },
+    /// The steady-state Kalman filter of eqs. 4-12.
+    Kalman {
+        /// `q_w` of eq. 5, per-sample (rad/s)^2 (> 0); None: set for [`crate::kalman_rate::DEFAULT_BANDWIDTH_HZ`].
+        q_omega: Option<f64>,
+    },
+    /// RLS with forgetting (eqs. 13-14).
+    Rls {
+        /// Forgetting factor lambda of eq. 14, per sample at [`RLS_REFERENCE_RATE_HZ`].
+        forgetting_at_reference: f64,
+    },
 }
 
 /// The settings of one wheel's pipeline (vehicle.toml wheel and `[filter]` section, resolved).
 #[derive(Debug, Clone, PartialEq)]
 pub struct WheelSettings {
+    /// Signed sensor axis along the axle, forward rolling positive.
     pub axle_axis: AxleAxis,
     /// Effective rolling radius (radius times calibration scale), m.
     pub radius_m: f64,
@@ -94,10 +101,16 @@ pub struct WheelSettings {
     pub sample_rate_hz: f64,
     /// Output grid rate, Hz.
     pub output_rate_hz: f64,
+    /// Gyro noise model: Sigma of the bias initialisation (eqs. 1-3), `q_n` and `q_b` of the Kalman filter (eq. 5).
     pub noise: GyroNoise,
+    /// The rate filter and its parameter.
     pub filter: RateFilterKind,
+    /// Length of the trailing standstill detection window, s (> 0).
     pub standstill_window_s: f64,
+    /// Standstill threshold, rad/s (> 0): on every axis' standard deviation over the window and on the axle rate's
+    /// distance from the window mean and from the known bias.
     pub standstill_threshold_rad_s: f64,
+    /// Shortest standstill run (detection window counted) that re-seeds the rate filter's bias, s (>= 0).
     pub bias_init_min_s: f64,
 }
 
@@ -295,8 +308,11 @@ struct IntegralSample {
 /// An accepted sample as the odometry sees it: time, cumulative distance and count of long gaps.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DistanceSample {
+    /// Sample time on the common clock, s.
     pub t_s: f64,
+    /// Cumulative wheel distance (integral of omega times the effective radius), m; held over long gaps.
     pub s_m: f64,
+    /// Long gaps (above `GAP_BRIDGE_S`) ending at or before this sample.
     pub long_gaps: u64,
 }
 
@@ -314,6 +330,7 @@ pub struct SpeedOutputs {
 }
 
 impl SpeedOutputs {
+    /// Empties every column (capacity kept).
     pub fn clear(&mut self) {
         self.t_s.clear();
         self.omega_rad_s.clear();
@@ -321,10 +338,12 @@ impl SpeedOutputs {
         self.speed_m_s.clear();
     }
 
+    /// Number of outputs (rows).
     pub fn len(&self) -> usize {
         self.t_s.len()
     }
 
+    /// True when there are no outputs.
     pub fn is_empty(&self) -> bool {
         self.t_s.is_empty()
     }
@@ -337,25 +356,35 @@ pub struct WheelDiagnostics {
     pub samples: u64,
     /// Samples dropped: time not increasing or not finite, or gyro not finite.
     pub dropped: u64,
+    /// Time of the first accepted sample, s (None before it).
     pub t_first_s: Option<f64>,
+    /// Time of the last accepted sample, s (None before the first).
     pub t_last_s: Option<f64>,
-    /// Intervals above `GAP_FACTOR` nominal periods, and the time lost in them beyond one period (s).
+    /// Intervals above `GAP_FACTOR` nominal periods.
     pub gaps: u64,
+    /// Time lost in those intervals beyond one nominal period each, s.
     pub gap_lost_s: f64,
-    /// Intervals above `GAP_BRIDGE_S` (not bridged), their total length and the first `MAX_LISTED` (start, end).
+    /// Intervals above `GAP_BRIDGE_S` (not bridged: the integrals are held).
     pub long_gaps: u64,
+    /// Total length of the long gaps, s.
     pub long_gaps_held_s: f64,
+    /// The first `MAX_LISTED` long gaps, (start, end) in s.
     pub long_gap_list: Vec<[f64; 2]>,
-    /// Samples flagged as standing, standstill runs and the first `MAX_LISTED` (first, last flagged time).
+    /// Samples flagged as standing.
     pub standstill_samples: u64,
+    /// Standstill runs started.
     pub standstill_runs: u64,
+    /// The first `MAX_LISTED` standstill runs, (first, last flagged time) in s.
     pub standstill_run_list: Vec<[f64; 2]>,
-    /// Axle bias of the last re-seed (None: never initialised), re-seeds and the first `MAX_LISTED` (t, bias).
+    /// Axle bias of the last re-seed, rad/s (None: never initialised).
     pub bias_rad_s: Option<f64>,
+    /// Re-seeds of the rate filter's bias (standstill runs that qualified, eqs. 1-3).
     pub bias_reseeds: u64,
+    /// The first `MAX_LISTED` re-seeds, (time the run ended in s, axle bias in rad/s).
     pub bias_reseed_list: Vec<[f64; 2]>,
-    /// Outputs emitted, and skipped because a long gap overlapped their interval.
+    /// Outputs emitted.
     pub outputs: u64,
+    /// Outputs skipped because a long gap overlapped their interval.
     pub outputs_skipped_gap: u64,
 }
 
@@ -762,10 +791,12 @@ impl OdometryOutputs {
         }
     }
 
+    /// Number of grid rows.
     pub fn len(&self) -> usize {
         self.t_s.len()
     }
 
+    /// True when there are no rows.
     pub fn is_empty(&self) -> bool {
         self.t_s.is_empty()
     }
@@ -792,6 +823,7 @@ impl PipelineOutputs {
 /// Odometry counters.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct OdometryDiagnostics {
+    /// Grid rows emitted.
     pub outputs: u64,
     /// Grid points beyond a wheel's last sample (its distance held), per wheel.
     pub held_outputs: [u64; 2],
@@ -842,6 +874,7 @@ impl OdometryPipeline {
         &self.wheels
     }
 
+    /// The odometry counters (per-wheel counters: [`WheelPipeline::diagnostics`]).
     pub fn diagnostics(&self) -> &OdometryDiagnostics {
         &self.diag
     }
@@ -856,10 +889,12 @@ impl OdometryPipeline {
         self.origin
     }
 
+    /// Track width `b` of eq. 16, m.
     pub fn track_width_m(&self) -> f64 {
         self.dr.track_width_m()
     }
 
+    /// Rate of the common output grid (both wheels' speeds and the odometry), Hz.
     pub fn output_rate_hz(&self) -> f64 {
         self.output_rate_hz
     }

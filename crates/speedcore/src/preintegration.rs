@@ -35,9 +35,13 @@ pub struct StepNoise {
 /// A pre-integrated increment: relative pose (m, m, rad) and its 3x3 covariance (row-major, symmetric).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Increment {
+    /// Forward displacement in the start pose's body frame, m.
     pub dx_m: f64,
+    /// Leftward displacement in the start pose's body frame, m.
     pub dy_m: f64,
+    /// Heading change, rad, wrapped to (-pi, pi].
     pub dtheta_rad: f64,
+    /// Covariance of the right perturbation of `(dx_m, dy_m, dtheta_rad)` (m^2, m rad, rad^2); zero below two poses.
     pub cov: [[f64; 3]; 3],
 }
 

@@ -17,8 +17,8 @@ pub const RADIO_HEADER_LEN: usize = 8;
 pub const MAX_RADIO_PACKET_LEN: usize = 32;
 /// Length of the STATUS payload.
 pub const NODE_STATUS_PAYLOAD_LEN: usize = 11;
-/// Length of a RECEIVER_STATUS body: the fields of docs/protocol.md add up to 16 bytes (the table's "18 bytes"
-/// is a typo; `tests/vectors/` and the firmware send 16).
+/// Length of a RECEIVER_STATUS body: the fields of docs/protocol.md, 16 bytes (`tests/vectors/` and the firmware
+/// send 16).
 pub const RECEIVER_STATUS_BODY_LEN: usize = 16;
 /// Longest RECEIVER_STATUS body a decoder accepts: fields may only ever be appended, so extra trailing bytes
 /// are ignored.

@@ -97,8 +97,11 @@ pub enum StreamEvent {
     Gap(GapEvent),
     /// Wheel `wheel`'s node restarted.
     Reset {
+        /// Wheel index (0 left, 1 right).
         wheel: usize,
+        /// Its node id.
         node: u8,
+        /// Node clock (continued across the reset) of the first packet after it, s.
         t_node_s: f64,
     },
 }
@@ -274,6 +277,7 @@ impl WheelStream {
         })
     }
 
+    /// The settings given to [`WheelStream::new`].
     pub fn settings(&self) -> &StreamSettings {
         &self.settings
     }
