@@ -34,6 +34,25 @@ def _non_negative(v: Any) -> str | None:
     return None if v >= 0 and math.isfinite(v) else f"must be a non-negative finite number, got {v!r}"
 
 
+_ZENOH_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial", "vsock")
+_ZENOH_IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+
+
+def endpoints_problem(v: Any) -> str | None:
+    """Zenoh locators ``<protocol>/<address>``; IP protocols need ``host:port``."""
+    for e in v:
+        if not isinstance(e, str) or "/" not in e:
+            return f"{e!r} is not a Zenoh endpoint '<protocol>/<address>' (e.g. 'tcp/192.0.2.10:7447')"
+        proto, addr = e.split("/", 1)
+        if proto not in _ZENOH_PROTOCOLS:
+            return f"{e!r}: unknown protocol {proto!r} (known: {', '.join(_ZENOH_PROTOCOLS)})"
+        if proto in _ZENOH_IP_PROTOCOLS:
+            host, _, port = addr.split("?", 1)[0].split("#", 1)[0].rpartition(":")
+            if not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+                return f"{e!r}: the address must be host:port with a port 0..65535"
+    return None
+
+
 def _one_of(*choices: str) -> Check:
     def check(v: Any) -> str | None:
         return None if v in choices else f"must be one of {', '.join(repr(c) for c in choices)}, got {v!r}"
@@ -220,6 +239,8 @@ _CHECKS: dict[str, dict[str, Check]] = {
     },
     "zenoh": {
         "mode": _one_of("peer", "client", "router"),
+        "listen": endpoints_problem,
+        "connect": endpoints_problem,
         "drop_wait_us": _in_range(0, 1_000_000),
         "pose_rate_hz": _in_range(0.1, 1000),
         "publish_batch_s": _in_range(0.0, 1.0),
@@ -296,8 +317,16 @@ def _build(cls: type, table: Any, where: str, checks: Mapping[str, Check], sourc
     return dataclasses.replace(base, **values)
 
 
-def _vehicle(doc: dict[str, Any], source: str) -> VehicleConfig:
-    vehicle_table = dict(doc.get("vehicle", {}))
+# the geometry a drive's vehicle.toml must give (interchange.md): defaults of another vehicle give wrong speeds
+VEHICLE_FILE_REQUIRED = {"vehicle": ("track_width_m",), "wheels.left": ("radius_m", "axle_axis"),
+                         "wheels.right": ("radius_m", "axle_axis")}
+
+
+def _vehicle(doc: dict[str, Any], source: str, *, require_geometry: bool = False) -> VehicleConfig:
+    vehicle_table = doc.get("vehicle", {})
+    if not isinstance(vehicle_table, dict):
+        raise ConfigError(f"{source}: [vehicle]: must be a table, got {vehicle_table!r}")
+    vehicle_table = dict(vehicle_table)
     base = VehicleConfig()
     vehicle = _build(VehicleConfig, vehicle_table, "[vehicle]", _CHECKS["vehicle"], source, base)
     wheels = doc.get("wheels", {})
@@ -310,6 +339,14 @@ def _vehicle(doc: dict[str, Any], source: str) -> VehicleConfig:
     right = _build(WheelConfig, wheels.get("right", {}), "[wheels.right]", _CHECKS["wheel"], source, vehicle.right)
     if left.node == right.node:
         raise ConfigError(f"{source}: [wheels.right] node: both wheels use node id {left.node}")
+    if require_geometry:
+        tables = {"vehicle": vehicle_table, "wheels.left": wheels.get("left", {}),
+                  "wheels.right": wheels.get("right", {})}
+        for section, keys in VEHICLE_FILE_REQUIRED.items():
+            for key in keys:
+                if key not in tables[section]:
+                    raise ConfigError(f"{source}: [{section}] {key}: missing (a drive's vehicle file must give the "
+                                      "track width and each wheel's radius and axle axis)")
     return dataclasses.replace(vehicle, left=left, right=right)
 
 
@@ -320,6 +357,12 @@ def _read(path: str | Path) -> dict[str, Any]:
             return tomllib.load(fh)
     except FileNotFoundError:
         raise ConfigError(f"{path}: file not found") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a directory, not a TOML file") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start}): TOML files are UTF-8") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
 
@@ -330,7 +373,7 @@ def load_vehicle(path: str | Path) -> VehicleConfig:
     unknown = set(doc) - {"vehicle", "wheels"}
     if unknown:
         raise ConfigError(f"{path}: [{min(unknown)}]: unknown section in a vehicle file (known: vehicle, wheels)")
-    return _vehicle(doc, str(path))
+    return _vehicle(doc, str(path), require_geometry=True)
 
 
 def parse_gateway(doc: dict[str, Any], source: str = "<dict>") -> GatewayConfig:
@@ -363,11 +406,19 @@ def parse_gateway(doc: dict[str, Any], source: str = "<dict>") -> GatewayConfig:
         gps_serial=_build(
             SerialPortConfig, serial.get("gps", {}), "[serial.gps]", _CHECKS["serial"], source, cfg.gps_serial
         ),
-        zenoh=_build(ZenohConfig, doc.get("zenoh", {}), "[zenoh]", _CHECKS["zenoh"], source),
+        zenoh=_zenoh(doc, source),
         fusion=_build(FusionConfig, doc.get("fusion", {}), "[fusion]", _CHECKS["fusion"], source),
         record=_build(RecordConfig, doc.get("record", {}), "[record]", _CHECKS["record"], source),
         log_level=level,
     )
+
+
+def _zenoh(doc: dict[str, Any], source: str) -> ZenohConfig:
+    z: ZenohConfig = _build(ZenohConfig, doc.get("zenoh", {}), "[zenoh]", _CHECKS["zenoh"], source)
+    if z.mode == "client" and not z.connect and not z.multicast_scouting and not z.config_file:
+        raise ConfigError(f"{source}: [zenoh] connect: mode 'client' without multicast scouting needs an endpoint "
+                          "to connect to (a router)")
+    return z
 
 
 def load_gateway(path: str | Path) -> GatewayConfig:

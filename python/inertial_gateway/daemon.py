@@ -858,10 +858,12 @@ class Daemon:
 
     # -------------------------------------------------------------------------------------------- lifecycle
 
-    def _open_recorder(self) -> None:
+    def _open_recorder(self) -> bool:
+        """Start the recorder if asked for; False if it cannot be opened (the daemon runs on without it when
+        [record] enabled asked, and stops when a path was given: ``run --record``, ``record --out``)."""
         rc = self.cfg.record
         if self.record_path is None and not rc.enabled:
-            return
+            return True
         path = self.record_path
         if path is None:
             stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
@@ -869,11 +871,13 @@ class Daemon:
         try:
             self.recorder = RecordingWriter(path, self.record_chunk_s or rc.chunk_s, self.cfg)
         except (ImportError, OSError) as exc:
-            log.error("recording disabled: cannot open the recorder", extra={"path": str(path), "error": repr(exc)})
+            log.error("cannot open the recorder" + ("" if self.record_path is not None else ": recording disabled"),
+                      extra={"path": str(path), "error": repr(exc)})
             self.recorder = None
-            return
+            return False
         self.recorder.start()
         log.info("recording", extra={"path": str(path)})
+        return True
 
     def run(self) -> int:
         """Run until stopped; returns the exit code (0 after SIGINT/SIGTERM, 1 if start-up failed)."""
@@ -893,7 +897,9 @@ class Daemon:
         except zenoh.ZError as exc:
             log.error("cannot open the Zenoh session", extra={"error": str(exc)})
             return 1
-        self._open_recorder()
+        if not self._open_recorder() and self.record_path is not None:
+            self.zout.close()
+            return 1
         core = self.core
         ports: list[tuple[str, SerialPortConfig, tuple[Callable[[float, bytes], list[Output]], ...]]] = [
             (WHEEL_CHANNEL, self.cfg.wheels_serial, (core.wheel_stage1, self._wheel_stage2)),

@@ -795,16 +795,40 @@ def read_drive(path: str | Path, accel: bool = False) -> Drive:
     t0 = time.perf_counter()
     heading = None
     if (root / "gps.csv").exists():
-        gps = read_gps_csv(root / "gps.csv")
+        gps_path = root / "gps.csv"
+        gps = read_gps_csv(gps_path)
     elif (root / "gps.nmea").exists():
-        gps, heading = read_gps_nmea(root / "gps.nmea")
+        gps_path = root / "gps.nmea"
+        gps, heading = read_gps_nmea(gps_path)
     else:
         raise DriveError(root / "gps.csv", None, "file not found (nor gps.nmea)")
+    heading_path = gps_path
     if (root / "heading.csv").exists():
-        heading = read_heading(root / "heading.csv")
+        heading_path = root / "heading.csv"
+        heading = read_heading(heading_path)
     truth = read_truth(root / "truth.csv") if (root / "truth.csv").exists() else None
     timings["other_s"] = time.perf_counter() - t0
+    _check_one_clock(root / "imu.csv", imu.t, gps_path, gps.t)
+    if heading is not None:
+        _check_one_clock(root / "imu.csv", imu.t, heading_path, heading.t)
     return Drive(root, vehicle, imu, gps, heading, truth, timings)
+
+
+# a file's times must come within this of the IMU's time span (interchange.md: one clock for all files)
+CLOCK_OVERLAP_MARGIN_S = 10.0
+
+
+def _check_one_clock(imu_path: Path, imu_t: F64, path: Path, t: F64) -> None:
+    """A file whose times all lie outside the IMU's span is on another clock (GPS UTC seconds beside host time,
+    a logger's offset): processed anyway, no fix would ever meet the odometry."""
+    if len(imu_t) == 0 or len(t) == 0:
+        return
+    lo, hi = float(np.min(imu_t)), float(np.max(imu_t))
+    inside = (t >= lo - CLOCK_OVERLAP_MARGIN_S) & (t <= hi + CLOCK_OVERLAP_MARGIN_S)
+    if not inside.any():
+        raise DriveError(path, None, f"its times {float(t[0]):.3f} .. {float(t[-1]):.3f} s do not overlap "
+                         f"{imu_path.name}'s {lo:.3f} .. {hi:.3f} s: all files of a drive share one clock "
+                         "(interchange.md)")
 
 
 # ---------------------------------------------------------------------------------------------------- writers

@@ -74,14 +74,28 @@ def main_echo(args: argparse.Namespace) -> int:
 
     Returns 1 when ``--count`` messages did not arrive within ``--duration`` or no state reply came, else 0.
     """
-    client = GatewayClient(
-        connect=args.connect,
-        prefix=args.prefix,
-        mode=args.mode,
-        listen=args.listen,
-        multicast_scouting=False if args.no_scouting else None,
-        config_file=args.zenoh_config,
-    )
+    import zenoh
+
+    from .config import endpoints_problem
+
+    for flag, endpoints in (("--connect", args.connect), ("--listen", args.listen)):
+        problem = endpoints_problem(endpoints or ())
+        if problem:
+            print(f"inertial-gateway echo: {flag}: {problem}", file=sys.stderr)
+            return 2
+    try:
+        client = GatewayClient(
+            connect=args.connect,
+            prefix=args.prefix,
+            mode=args.mode,
+            listen=args.listen,
+            multicast_scouting=False if args.no_scouting else None,
+            config_file=args.zenoh_config,
+        )
+    except zenoh.ZError as exc:
+        print(f"inertial-gateway echo: cannot open the Zenoh session (check --connect / --listen / --mode): {exc}",
+              file=sys.stderr)
+        return 2
     try:
         if args.state:
             return _print_state(client, args)

@@ -487,6 +487,18 @@ def _summary(report: dict[str, Any]) -> str:
             lines.append(f"dead reckoning (anchored at GPS + heading): RMSE {an['rmse_m']:.2f} m")
         if "fused" in acc:
             lines.append(f"fused RMSE {acc['fused']['rmse_m']:.2f} m vs raw GPS {acc['raw_gps']['rmse_m']:.2f} m")
+    cal = report.get("calibration")
+    if cal:
+        def num(key: str, fmt: str, scale: float = 1.0) -> str:
+            v = cal.get(key)
+            return format(scale * v, fmt) if isinstance(v, (int, float)) and math.isfinite(v) else "n/a"
+
+        found = (f"radius scales left {num('radius_scale_left', '.4f')} +- {num('sigma_radius_scale_left', '.2f', 100)}"
+                 f" %, right {num('radius_scale_right', '.4f')} +- {num('sigma_radius_scale_right', '.2f', 100)} %, "
+                 f"track {num('track_width_m', '.3f')} +- {num('sigma_track_width_m', '.3f')} m")
+        lines.append(f"calibration applied: {found}" if cal.get("applied") else
+                     f"calibration NOT applied (not reliable: radius sigma over 0.5 % or track over 3 %; a longer "
+                     f"drive with turns and straights helps): {found}")
     return "\n".join(lines)
 
 
@@ -494,12 +506,20 @@ def main_process(args: argparse.Namespace) -> int:
     """``inertial-gateway process``: 0 on success, 2 on a bad drive or configuration."""
     progress = {"auto": None, "on": True, "off": False}[args.progress]
     try:
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"process: --out {args.out}: cannot create the output folder: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    try:
         report = process_drive(
             args.drive, args.out, filter_kind=args.filter, mode=args.mode, config=args.config,
             calibrate=args.calibrate, plots=not args.no_plots, progress=progress,
         )
     except (DriveError, ConfigError) as exc:
         print(f"process: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # writing the outputs: disk full, permissions
+        print(f"process: {exc.filename or args.out}: cannot write: {exc.strerror or exc}", file=sys.stderr)
         return 2
     print(_summary(report))
     print(f"wrote {args.out}/speeds.csv, odometry.csv, trajectory.csv, report.json")

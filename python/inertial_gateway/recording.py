@@ -422,6 +422,31 @@ class RecordingReader:
         return parse_gateway(json.loads(text), f"{self.path} (recorded config)")
 
 
+def not_a_recording(path: str | os.PathLike[str]) -> str | None:
+    """Why ``path`` cannot be a recording (missing, not a file, no MCAP magic at its start), or None. A truncated
+    recording still starts with the magic; anything else (a CSV, an empty file) is refused rather than read as a
+    recording with nothing in it."""
+    import struct
+
+    from mcap.data_stream import ReadDataStream
+    from mcap.exceptions import EndOfFile, InvalidMagic
+    from mcap.stream_reader import read_magic
+
+    p = Path(path)
+    if not p.exists():
+        return "file not found"
+    if not p.is_file():
+        return "not a file"
+    try:
+        with open(p, "rb") as fh:
+            read_magic(ReadDataStream(fh))
+    except (InvalidMagic, EndOfFile, struct.error):
+        return "not an MCAP recording (it does not start with the MCAP magic)"
+    except OSError as exc:
+        return f"cannot read: {exc.strerror or exc}"
+    return None
+
+
 def read_recording(path: str | os.PathLike[str]) -> Iterator[Record]:
     """Iterate the records of a recording (see `Record`); a truncated file yields what it has, without raising."""
     return iter(RecordingReader(path))
@@ -626,8 +651,9 @@ def main_export(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"inertial-gateway export: {exc}", file=sys.stderr)
         return 2
-    if not Path(args.recording).is_file():
-        print(f"inertial-gateway export: {args.recording}: file not found", file=sys.stderr)
+    problem = not_a_recording(args.recording)
+    if problem:
+        print(f"inertial-gateway export: {args.recording}: {problem}", file=sys.stderr)
         return 2
     summary = export_drive(args.recording, args.out, vehicle=vehicle, gps_format=args.gps_format)
     print(json.dumps(summary, indent=2, default=str))
@@ -790,8 +816,12 @@ def main_replay(args: argparse.Namespace) -> int:
     """
     from .config import ConfigError
 
-    if not Path(args.recording).is_file():
-        print(f"inertial-gateway replay: {args.recording}: file not found", file=sys.stderr)
+    problem = not_a_recording(args.recording)
+    if problem:
+        print(f"inertial-gateway replay: {args.recording}: {problem}", file=sys.stderr)
+        return 2
+    if args.speed <= 0 or not math.isfinite(args.speed):
+        print(f"inertial-gateway replay: --speed must be a positive number, got {args.speed}", file=sys.stderr)
         return 2
     try:
         cfg = load_gateway(args.config) if args.config else RecordingReader(args.recording).config()
@@ -841,8 +871,11 @@ def main_replay(args: argparse.Namespace) -> int:
             for m in report.mismatches:
                 print(f"  {m['key']}[{m['index']}]: recorded {canonical(m['recorded'])}")
                 print(f"  {' ' * len(m['key'])}  produced {canonical(m['produced'])}")
-            print("check: OK" if report.ok else "check: FAILED")
-    return 0 if (report.ok or not args.check) else 1
+            if report.compared == 0:
+                print("check: FAILED (the recording holds no outputs to compare)")
+            else:
+                print("check: OK" if report.ok else "check: FAILED")
+    return 0 if not args.check or (report.ok and report.compared > 0) else 1
 
 
 # ---------------------------------------------------------------------------------------------------- record

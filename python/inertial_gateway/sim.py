@@ -66,6 +66,7 @@ import json
 import math
 import time
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -1185,13 +1186,30 @@ def write_drive(drive: Drive, out_dir: str | Path) -> Path:
 # ============================================================================================== CLI
 
 
+def _float_in(lo: float, hi: float) -> Callable[[str], float]:
+    """An argparse type: a float in [lo, hi] (argparse then reports a bad value and exits 2)."""
+
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"must be in {lo:g} .. {hi:g}, got {text}")
+        return v
+
+    return parse
+
+
 def add_simulate_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``inertial-gateway simulate``."""
     parser.add_argument("--scenario", default="husky-loop", choices=sorted(SCENARIOS), help="built-in scenario")
     parser.add_argument("--out", help="write the drive (interchange layout with truth) into this folder")
     parser.add_argument("--seed", type=int, default=0, help="seed of every random source (default 0)")
-    parser.add_argument("--rate-hz", type=float, default=1660.0, help="gyro rate per wheel (default 1660)")
-    parser.add_argument("--duration-scale", type=float, default=1.0, help="scale straights and standstills")
+    parser.add_argument("--rate-hz", type=_float_in(10.0, 20_000.0), default=1660.0,
+                        help="gyro rate per wheel, 10 .. 20000 (default 1660)")
+    parser.add_argument("--duration-scale", type=_float_in(0.01, 100.0), default=1.0,
+                        help="scale straights and standstills, 0.01 .. 100 (default 1)")
     parser.add_argument("--serial", action="store_true", help="play the drive in real time into pseudo-terminals")
     parser.add_argument("--ports-file", help="--serial: write the pty paths (JSON) here")
     parser.add_argument("--gps-format", choices=("nmea", "vectornav"), default="nmea", help="--serial: GPS port format")

@@ -184,6 +184,26 @@ def test_decode_bad_usage() -> None:
     assert res.returncode == 2 and "--date" in res.stderr
 
 
+def test_output_cut_short_and_bad_arguments_are_not_tracebacks(tmp_path: Path) -> None:
+    """`decode ... | head -1`: the closed pipe ends the command quietly; out-of-range simulator settings and a
+    malformed Zenoh endpoint are usage errors (exit 2) naming the option."""
+    from inertial_gateway import speedcore
+
+    enc = speedcore.FrameEncoder(0)
+    path = tmp_path / "receiver.bin"
+    path.write_bytes(b"".join(enc.encode(1_000_000 + k * 2410, 1_001_500 + k * 2410, np.zeros((4, 3)), None)
+                              for k in range(20000)))
+    proc = subprocess.run(f"{sys.executable} -m inertial_gateway.cli decode {path} --format frames | head -1",
+                          check=False, shell=True, capture_output=True, text=True, timeout=60, env=ENV)
+    assert proc.stdout.startswith("{"), proc.stdout[:200]
+    assert "Traceback" not in proc.stderr and "BrokenPipe" not in proc.stderr, proc.stderr
+    for args, needle in ((["simulate", "--rate-hz", "0"], "--rate-hz: must be in"),
+                         (["simulate", "--duration-scale", "-1"], "--duration-scale: must be in"),
+                         (["echo", "--connect", "garbage", "--duration", "1"], "--connect: 'garbage' is not a Zenoh")):
+        res = run_cli(*args)
+        assert res.returncode == 2 and needle in res.stderr and "Traceback" not in res.stderr, (args, res.stderr)
+
+
 # ------------------------------------------------------------------------------------------------ echo / client
 
 PUBLISHER = r"""

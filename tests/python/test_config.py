@@ -41,6 +41,10 @@ def test_real_drive_vehicle_file_loads(real_drive: Path) -> None:
         ("[telemetry]\nx = 1\n", "[telemetry]: unknown section"),
         ("[wheels.right]\nnode = 0\n", "[wheels.right] node: both wheels"),
         ("[filter\nkind = 'kf'\n", "not valid TOML"),
+        ("vehicle = 5\n", "[vehicle]: must be a table"),
+        ("[zenoh]\nlisten = ['garbage']\n", "[zenoh] listen: 'garbage' is not a Zenoh endpoint"),
+        ("[zenoh]\nconnect = ['tcp/192.0.2.10']\n", "[zenoh] connect: 'tcp/192.0.2.10': the address must be host:port"),
+        ("[zenoh]\nmode = 'client'\nmulticast_scouting = false\n", "[zenoh] connect: mode 'client'"),
     ],
 )
 def test_bad_values_name_file_and_key(tmp_path: Path, text: str, needle: str) -> None:
@@ -50,6 +54,34 @@ def test_bad_values_name_file_and_key(tmp_path: Path, text: str, needle: str) ->
         config.load_gateway(path)
     assert str(path) in str(exc.value)
     assert needle in str(exc.value)
+
+
+def test_unreadable_files_are_config_errors(tmp_path: Path) -> None:
+    bad = tmp_path / "latin1.toml"
+    bad.write_bytes(b"[vehicle]\nname = 'caf\xe9'\n")
+    with pytest.raises(config.ConfigError, match="not UTF-8"):
+        config.load_gateway(bad)
+    with pytest.raises(config.ConfigError, match="is a directory"):
+        config.load_gateway(tmp_path)
+
+
+@pytest.mark.parametrize("missing", ["track_width_m", "right radius_m", "left axle_axis"])
+def test_drive_vehicle_file_must_give_the_geometry(tmp_path: Path, real_drive: Path, missing: str) -> None:
+    """interchange.md's vehicle.toml gives the track width and both wheels' radius and axle axis: another
+    vehicle's defaults would give wrong speeds without a word (a gateway.toml may leave them to the defaults)."""
+    lines = (real_drive / "vehicle.toml").read_text().splitlines()
+    section, key = "", missing.split()[-1]
+    want = {"track_width_m": "vehicle", "right radius_m": "wheels.right", "left axle_axis": "wheels.left"}[missing]
+    kept = []
+    for line in lines:
+        if line.strip().startswith("["):
+            section = line.strip().strip("[]")
+        if not (section == want and line.split("=")[0].strip() == key):
+            kept.append(line)
+    path = tmp_path / "vehicle.toml"
+    path.write_text("\n".join(kept) + "\n")
+    with pytest.raises(config.ConfigError, match=rf"\[{want}\] {key}: missing"):
+        config.load_vehicle(path)
 
 
 def test_missing_file() -> None:

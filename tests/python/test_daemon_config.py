@@ -74,6 +74,18 @@ def test_good_config_passes_check_config(tmp_path: Path) -> None:
     assert "ok" in proc.stdout and "vehicle/testcar" in proc.stdout and "/dev/null-wheels" in proc.stdout
 
 
+def test_record_into_an_unwritable_path_stops_at_start(tmp_path: Path) -> None:
+    """`record --out` asks for a recording: when it cannot be opened the daemon stops (exit 1) instead of running
+    on without one; with [record] enabled it runs on and says recording is disabled."""
+    good = tmp_path / "gateway.toml"
+    good.write_text(GOOD)
+    (tmp_path / "a_file").write_text("")
+    proc = _run("-m", "inertial_gateway.cli", "record", "--config", str(good), "--out",
+                str(tmp_path / "a_file" / "x.mcap"))
+    assert proc.returncode == 1, (proc.returncode, proc.stderr)
+    assert "cannot open the recorder" in proc.stderr and "x.mcap" in proc.stderr
+
+
 def test_zenoh_config_from_gateway_keys() -> None:
     cfg = parse_gateway(
         {

@@ -298,6 +298,39 @@ def test_malformed_gps_and_missing_files_are_named(real_drive: Path, tmp_path: P
         read_drive(folder)
 
 
+def test_gps_on_another_clock_is_rejected(real_drive: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """interchange.md: one clock for all files. A gps.csv 100,000 s off (another clock) used to be processed with
+    every fix extrapolated and the fusion never started; it is an error naming both files' spans."""
+    folder = _broken_copy(real_drive, tmp_path, 1, None)
+    gps = folder / "gps.csv"
+    gps.chmod(0o644)
+    lines = gps.read_text().splitlines()
+    head, rows = lines[0], [r.split(",") for r in lines[1:] if r and not r.startswith("#")]
+    it = head.split(",").index("t")
+    for r in rows:
+        r[it] = repr(float(r[it]) + 100_000.0)
+    gps.write_text("\n".join([head] + [",".join(r) for r in rows]) + "\n")
+    with pytest.raises(DriveError, match=r"gps\.csv: .*do not overlap imu\.csv's .*one clock"):
+        read_drive(folder)
+    capsys.readouterr()
+    assert cli.main(["process", str(folder), "--out", str(tmp_path / "out"), "--no-plots"]) == 2
+    assert "do not overlap" in capsys.readouterr().err
+
+
+def test_cli_says_whether_calibration_was_applied_and_checks_the_out_folder(
+        real_drive: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """The real drive is too short for calibration (radius sigma ~2 %): the summary says it was not applied
+    instead of printing the uncalibrated result as if it were; an --out that cannot be a folder is refused."""
+    out = tmp_path / "out"
+    capsys.readouterr()
+    assert cli.main(["process", str(real_drive), "--out", str(out), "--calibrate", "--no-plots",
+                     "--progress", "off"]) == 0
+    printed = capsys.readouterr().out
+    assert "calibration NOT applied" in printed and "radius scales left" in printed, printed
+    assert cli.main(["process", str(real_drive), "--out", str(out / "speeds.csv"), "--no-plots"]) == 2
+    assert "cannot create the output folder" in capsys.readouterr().err
+
+
 def test_no_fix_rows_may_have_empty_positions(tmp_path: Path) -> None:
     """interchange.md: a `fix` 0 row must be ignored, whatever its lat/lon hold (loggers write them empty);
     an empty position on a row with a fix is an error that names the line and the column."""

@@ -392,6 +392,31 @@ def test_replay_reproduces_the_core_bit_for_bit(tmp_path: Path) -> None:
     assert canonical(bad.mismatches[0]["recorded"]) != canonical(bad.mismatches[0]["produced"])
 
 
+def test_replay_and_export_refuse_what_is_not_a_recording(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """A CSV or an empty file used to replay as an empty "truncated recording" and pass --check (exit 0)."""
+    from inertial_gateway import cli
+
+    csv = tmp_path / "imu.csv"
+    csv.write_text("t,wheel,gx,gy,gz\n0.0,left,0,0,0\n")
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(b"")
+    for path in (csv, empty, tmp_path):
+        for argv in (["replay", str(path), "--check"], ["export", str(path), "--out", str(tmp_path / "out")]):
+            capsys.readouterr()
+            assert cli.main(argv) == 2, argv
+            err = capsys.readouterr().err
+            assert str(path) in err and ("not an MCAP recording" in err or "not a file" in err), err
+    assert not (tmp_path / "out").exists()
+    # a recording with no outputs has nothing to check against
+    inputs_only = tmp_path / "inputs.mcap"
+    with Recorder(inputs_only, config=GatewayConfig()) as rec:
+        rec.tick(1.0)
+    capsys.readouterr()
+    assert cli.main(["replay", str(inputs_only), "--check"]) == 1
+    assert "no outputs to compare" in capsys.readouterr().out
+    assert cli.main(["replay", str(inputs_only), "--realtime", "--speed", "0"]) == 2
+
+
 def test_replay_of_a_sigkilled_recording(tmp_path: Path) -> None:
     """The recorder's own file cut at a chunk boundary (as kill -9 leaves it) still replays and checks."""
     reads, _ = _synthetic_streams(3.0)
