@@ -178,7 +178,8 @@ def decode_gnss(
 def add_decode_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``inertial-gateway decode``: the file, ``--format``, ``--vehicle``, ``--date``, output filters."""
     parser.add_argument("file", help="raw capture or log file ('-' for standard input)")
-    parser.add_argument("--format", "-f", choices=("frames", "nmea", "vectornav"), default="frames")
+    parser.add_argument("--format", "-f", choices=("frames", "nmea", "vectornav"), default="frames",
+                        help="receiver frames (default), NMEA 0183 or VectorNav ASCII")
     parser.add_argument("--vehicle", help="vehicle.toml for the node -> wheel names (default: node 0 left, 1 right)")
     parser.add_argument("--date", help="UTC date (YYYY-MM-DD) for a GGA-only NMEA log (default: from RMC, else today)")
     parser.add_argument("--no-events", action="store_true", help="frames: print samples only, no decoder events")

@@ -396,6 +396,7 @@ class _Table:
 
 
 def _split_header(line: bytes) -> list[str]:
+    line = line.removeprefix(b"\xef\xbb\xbf")  # the UTF-8 byte order mark spreadsheet exports put first
     return [f.strip().decode("utf-8", "replace").strip('"') for f in line.rstrip(b"\r\n").split(b",")]
 
 
@@ -466,6 +467,8 @@ def _read_table(path: Path, columns: Sequence[_Column]) -> _Table:
         if col.required and col.name not in header:
             raise DriveError(
                 path, header_line, f"missing column '{col.name}' (the header has: {', '.join(header)})"
+                + (": columns are separated by commas" if len(header) == 1 and any(c in header[0] for c in ";\t")
+                   else "")
             )
     table = _Table(path, header_line, header)
     wanted = [(c, header.index(c.name)) for c in columns if c.name in header]
@@ -685,7 +688,7 @@ def read_gps_csv(path: str | Path) -> GpsData:
         badrow = np.flatnonzero(keep & ~(np.abs(c[name]) <= lim))
         if badrow.size:
             row = int(badrow[0])
-            what = "empty value" if np.isnan(c[name][row]) else f"{c[name][row]!r} is not a WGS84 angle"
+            what = "empty value" if np.isnan(c[name][row]) else f"{float(c[name][row])!r} is not a WGS84 angle"
             raise DriveError(path, table.line_of(row), f"column '{name}': {what}")
     return GpsData(
         t=t[keep],

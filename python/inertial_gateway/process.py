@@ -522,5 +522,6 @@ def main_process(args: argparse.Namespace) -> int:
         print(f"process: {exc.filename or args.out}: cannot write: {exc.strerror or exc}", file=sys.stderr)
         return 2
     print(_summary(report))
-    print(f"wrote {args.out}/speeds.csv, odometry.csv, trajectory.csv, report.json")
+    plots = ", the plots (*.png) and report.html" if not args.no_plots else ""
+    print(f"wrote {args.out}/speeds.csv, odometry.csv, trajectory.csv, report.json{plots}")
     return 0

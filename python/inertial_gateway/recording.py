@@ -882,10 +882,13 @@ def main_replay(args: argparse.Namespace) -> int:
 
 
 def add_record_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of ``inertial-gateway record``: ``--config``, ``--out`` and ``--chunk-s``."""
+    """Options of ``inertial-gateway record``: ``--config``, ``--out``, ``--chunk-s`` and run's log options."""
     parser.add_argument("--config", "-c", required=True, help="gateway.toml")
     parser.add_argument("--out", "-o", required=True, help="MCAP file to record into")
     parser.add_argument("--chunk-s", type=float, help="close a chunk at least this often (default: [record] chunk_s)")
+    parser.add_argument("--log-format", choices=("auto", "json", "text"), default="auto", help="as for run")
+    parser.add_argument("--log-level", choices=("debug", "info", "warning", "error"), default=None,
+                        help="as for run")
 
 
 def main_record(args: argparse.Namespace) -> int:
@@ -898,7 +901,8 @@ def main_record(args: argparse.Namespace) -> int:
 
     run_parser = argparse.ArgumentParser(prog="inertial-gateway run")
     daemon.add_run_arguments(run_parser)
-    run_args = run_parser.parse_args(["--config", args.config])
+    run_args = run_parser.parse_args(["--config", args.config, "--log-format", args.log_format]
+                                     + (["--log-level", args.log_level] if args.log_level else []))
     run_args.command = "run"
     run_args.record_path = str(args.out)
     run_args.record_chunk_s = args.chunk_s

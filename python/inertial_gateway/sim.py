@@ -1203,7 +1203,7 @@ def _float_in(lo: float, hi: float) -> Callable[[str], float]:
 
 def add_simulate_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``inertial-gateway simulate``."""
-    parser.add_argument("--scenario", default="husky-loop", choices=sorted(SCENARIOS), help="built-in scenario")
+    parser.add_argument("--scenario", default="husky-loop", choices=sorted(SCENARIOS), help="built-in scenario (default husky-loop)")
     parser.add_argument("--out", help="write the drive (interchange layout with truth) into this folder")
     parser.add_argument("--seed", type=int, default=0, help="seed of every random source (default 0)")
     parser.add_argument("--rate-hz", type=_float_in(10.0, 20_000.0), default=1660.0,

@@ -331,6 +331,20 @@ def test_cli_says_whether_calibration_was_applied_and_checks_the_out_folder(
     assert "cannot create the output folder" in capsys.readouterr().err
 
 
+def test_byte_order_mark_is_read_and_a_wrong_separator_is_named(real_drive: Path, tmp_path: Path) -> None:
+    """Spreadsheet exports start with a UTF-8 byte order mark: read as if absent. A semicolon-separated file
+    gets an error that says columns are separated by commas."""
+    folder = _broken_copy(real_drive, tmp_path, 1, None)
+    imu = folder / "imu.csv"
+    imu.write_bytes(b"\xef\xbb\xbf" + (real_drive / "imu.csv").read_bytes())
+    assert len(read_drive(folder).imu.t) == len(read_drive(real_drive).imu.t)
+    gps = folder / "gps.csv"
+    gps.chmod(0o644)
+    gps.write_text(gps.read_text().replace(",", ";"))
+    with pytest.raises(DriveError, match="columns are separated by commas"):
+        read_drive(folder)
+
+
 def test_no_fix_rows_may_have_empty_positions(tmp_path: Path) -> None:
     """interchange.md: a `fix` 0 row must be ignored, whatever its lat/lon hold (loggers write them empty);
     an empty position on a row with a fix is an error that names the line and the column."""
