@@ -215,8 +215,10 @@ class GatewayConfig:
 
 # Per-key checks; keys not listed only get a type check against the dataclass default.
 _CHECKS: dict[str, dict[str, Check]] = {
-    "vehicle": {"track_width_m": _positive},
-    "wheel": {"radius_m": _positive, "axle_axis": _one_of(*AXLE_AXES), "node": _in_range(0, 15), "radius_scale": _positive},
+    # ground vehicles: a track of 0.05-10 m, a wheel radius of 0.01-3 m (a value in mm or inches is an error)
+    "vehicle": {"track_width_m": _in_range(0.05, 10.0)},
+    "wheel": {"radius_m": _in_range(0.01, 3.0), "axle_axis": _one_of(*AXLE_AXES), "node": _in_range(0, 15),
+              "radius_scale": _in_range(0.5, 2.0)},
     "filter": {
         "kind": _one_of("kf", "rls"),
         "gyro": _one_of("lsm6ds33", "l3gd20h"),

@@ -98,6 +98,7 @@ class HeadingData:
     t: F64
     yaw_enu: F64
     source: str = "heading.csv"
+    notes: list[str] = field(default_factory=list)
 
     def __len__(self) -> int:
         return int(self.t.size)
@@ -668,6 +669,20 @@ def read_imu(path: str | Path, accel: bool = False) -> ImuData:
     return ImuData(t=t, wheel=wheel, gyro_rad_s=gyro, accel_m_s2=acc)
 
 
+def _increasing_rows(table: _Table, t: F64, notes: list[str]) -> npt.NDArray[np.bool_]:
+    """Rows whose time is later than every earlier row's (interchange.md asks increasing time only of imu.csv):
+    repeated or earlier times are dropped, as the daemon drops out-of-order fixes, and noted."""
+    if t.size < 2:
+        return np.ones(t.size, dtype=bool)
+    ok = np.ones(t.size, dtype=bool)
+    ok[1:] = t[1:] > np.maximum.accumulate(t)[:-1]
+    if not ok.all():
+        first = int(np.flatnonzero(~ok)[0])
+        notes.append(f"{int((~ok).sum())} rows dropped: their time does not increase (the first at line "
+                     f"{table.line_of(first)}, t = {float(t[first])!r})")
+    return ok
+
+
 def read_gps_csv(path: str | Path) -> GpsData:
     """Read ``gps.csv`` (t, lat, lon required; alt, fix, hdop optional). Rows with ``fix`` 0 are dropped;
     an empty ``fix`` counts as a fix."""
@@ -677,12 +692,13 @@ def read_gps_csv(path: str | Path) -> GpsData:
     table = _read_table(path, cols)
     c = table.columns
     t = c["t"]
-    _check_increasing(table, t, "")
+    notes: list[str] = []
+    in_order = _increasing_rows(table, t, notes)
     n = t.size
     nan = np.full(n, np.nan)
     fix = c.get("fix", np.full(n, 1.0))
     fix = np.where(np.isnan(fix), 1.0, fix)
-    keep = fix != 0
+    keep = (fix != 0) & in_order
     # lat/lon may be empty on no-fix rows; on the others they must be WGS84 angles
     for name, lim in (("lat", 90.0), ("lon", 360.0)):
         badrow = np.flatnonzero(keep & ~(np.abs(c[name]) <= lim))
@@ -698,7 +714,8 @@ def read_gps_csv(path: str | Path) -> GpsData:
         fix=fix[keep].astype(np.int64),
         hdop=c.get("hdop", nan)[keep],
         source=path.name,
-        rows_no_fix=int(n - keep.sum()),
+        rows_no_fix=int((in_order & (fix == 0)).sum()),
+        notes=notes,
     )
 
 
@@ -765,8 +782,9 @@ def read_heading(path: str | Path) -> HeadingData:
     """Read ``heading.csv`` (t, yaw in radians ENU)."""
     path = Path(path)
     table = _read_table(path, [_Column("t", "f", True), _Column("yaw", "f", True)])
-    _check_increasing(table, table.columns["t"], "")
-    return HeadingData(t=table.columns["t"], yaw_enu=table.columns["yaw"], source=path.name)
+    notes: list[str] = []
+    ok = _increasing_rows(table, table.columns["t"], notes)
+    return HeadingData(t=table.columns["t"][ok], yaw_enu=table.columns["yaw"][ok], source=path.name, notes=notes)
 
 
 def read_truth(path: str | Path) -> TruthData:

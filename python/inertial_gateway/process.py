@@ -405,6 +405,9 @@ def process_loaded(
             "config_file": str(config) if config is not None else None,
             "sample_rate_hz": rates,
         },
+        "notes": [f"[filter] output_rate_hz {filt.output_rate_hz:g} is above wheel '{w}''s sample rate "
+                  f"{rates[w]:.0f} Hz: outputs repeat between samples" for w in WHEEL_NAMES
+                  if filt.output_rate_hz > rates[w]],
         "utm": utm,
         "origin": {"x_m": origin[0], "y_m": origin[1], "yaw_enu": origin[2], "t_gps": float(gps.t[0]),
                    "yaw_source": yaw_source},
@@ -428,6 +431,8 @@ def process_loaded(
         "fusion": fusion_diag,
         "calibration": calibration,
         "gps_source": {"file": gps.source, "notes": gps.notes},
+        "heading_source": None if drive.heading is None else {"file": drive.heading.source,
+                                                              "notes": drive.heading.notes},
     }
     if drive.truth is not None:
         report["accuracy"] = score_against_truth(result, drive.truth, trajectory, gps.t, east, north)
@@ -487,6 +492,7 @@ def _summary(report: dict[str, Any]) -> str:
             lines.append(f"dead reckoning (anchored at GPS + heading): RMSE {an['rmse_m']:.2f} m")
         if "fused" in acc:
             lines.append(f"fused RMSE {acc['fused']['rmse_m']:.2f} m vs raw GPS {acc['raw_gps']['rmse_m']:.2f} m")
+    lines += [f"note: {n}" for n in report.get("notes", [])]
     cal = report.get("calibration")
     if cal:
         def num(key: str, fmt: str, scale: float = 1.0) -> str:

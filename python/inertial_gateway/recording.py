@@ -829,6 +829,9 @@ def main_replay(args: argparse.Namespace) -> int:
         print(f"inertial-gateway replay: {exc}", file=sys.stderr)
         return 2
     cfg = cfg or GatewayConfig()
+    from .diagnostics import setup_logging
+
+    setup_logging(cfg.log_level, "text")  # the core's warnings (a stale wheel, a bad GPS line) with their fields
     publisher = None
     publish = None
     if args.publish:

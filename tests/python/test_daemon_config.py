@@ -41,7 +41,7 @@ def _run(*args: str, timeout: float = 30.0) -> subprocess.CompletedProcess[str]:
         ('[zenoh]\nlisten_on = ["tcp/0.0.0.0:7447"]\n', ["[zenoh] listen_on", "unknown key"]),
         ('[serial.wheels]\nbaud = "fast"\n', ["[serial.wheels] baud", "'fast'"]),
         ("[zenoh]\ndrop_wait_us = -5\n", ["[zenoh] drop_wait_us", "-5"]),
-        ("[wheels.left]\nradius_m = 0.0\n", ["[wheels.left] radius_m", "positive"]),
+        ("[wheels.left]\nradius_m = 0.0\n", ["[wheels.left] radius_m", "must be in [0.01, 3.0]"]),
         ("[gateway]\nx = 1\n", ["[gateway]", "unknown section"]),
         ("[vehicle\nname = 1\n", ["not valid TOML"]),
     ],

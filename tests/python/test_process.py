@@ -329,6 +329,12 @@ def test_cli_says_whether_calibration_was_applied_and_checks_the_out_folder(
     assert "calibration NOT applied" in printed and "radius scales left" in printed, printed
     assert cli.main(["process", str(real_drive), "--out", str(out / "speeds.csv"), "--no-plots"]) == 2
     assert "cannot create the output folder" in capsys.readouterr().err
+    # an output rate above the ~120 Hz of this drive's IMUs is said, not silently upsampled
+    cfg = tmp_path / "gateway.toml"
+    cfg.write_text("[filter]\noutput_rate_hz = 1000.0\n")
+    assert cli.main(["process", str(real_drive), "--out", str(out), "--config", str(cfg), "--no-plots",
+                     "--progress", "off"]) == 0
+    assert "note: [filter] output_rate_hz 1000 is above wheel 'left''s sample rate" in capsys.readouterr().out
 
 
 def test_byte_order_mark_is_read_and_a_wrong_separator_is_named(real_drive: Path, tmp_path: Path) -> None:
@@ -343,6 +349,21 @@ def test_byte_order_mark_is_read_and_a_wrong_separator_is_named(real_drive: Path
     gps.write_text(gps.read_text().replace(",", ";"))
     with pytest.raises(DriveError, match="columns are separated by commas"):
         read_drive(folder)
+
+
+def test_gps_and_heading_rows_out_of_time_order_are_dropped_and_noted(tmp_path: Path) -> None:
+    """interchange.md asks increasing time of imu.csv only: a GPS or heading row repeating or going back in time
+    (loggers do write them) is dropped, as the daemon drops out-of-order fixes, and noted, not a rejected drive."""
+    gps = tmp_path / "gps.csv"
+    gps.write_text("t,lat,lon,fix\n0.0,22.3,87.3,1\n0.2,22.3,87.3,1\n0.2,22.3,87.3,1\n0.1,22.3,87.3,1\n"
+                   "0.4,22.3,87.3,0\n0.6,22.3,87.3,1\n")
+    g = drive.read_gps_csv(gps)
+    assert g.t.tolist() == [0.0, 0.2, 0.6] and g.rows_no_fix == 1
+    assert g.notes and "2 rows dropped" in g.notes[0] and "line 4" in g.notes[0], g.notes
+    head = tmp_path / "heading.csv"
+    head.write_text("t,yaw\n0.0,1.0\n0.1,1.1\n0.1,1.2\n0.2,1.3\n")
+    h = drive.read_heading(head)
+    assert h.t.tolist() == [0.0, 0.1, 0.2] and h.yaw_enu.tolist() == [1.0, 1.1, 1.3] and len(h.notes) == 1
 
 
 def test_no_fix_rows_may_have_empty_positions(tmp_path: Path) -> None:
