@@ -812,7 +812,8 @@ def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
 def main_replay(args: argparse.Namespace) -> int:
     """``inertial-gateway replay``: run the recording through `replay` and print the report (``--json``: as JSON).
 
-    Returns 0; 1 if ``--check`` found a difference; 2 on a bad configuration or a missing recording.
+    Returns 0; 1 if ``--check`` found a difference or nothing to compare; 2 on a bad configuration, a missing
+    recording or a file that is not one.
     """
     from .config import ConfigError
 
