@@ -325,12 +325,8 @@ VEHICLE_FILE_REQUIRED = {"vehicle": ("track_width_m",), "wheels.left": ("radius_
 
 
 def _vehicle(doc: dict[str, Any], source: str, *, require_geometry: bool = False) -> VehicleConfig:
-    vehicle_table = doc.get("vehicle", {})
-    if not isinstance(vehicle_table, dict):
-        raise ConfigError(f"{source}: [vehicle]: must be a table, got {vehicle_table!r}")
-    vehicle_table = dict(vehicle_table)
-    base = VehicleConfig()
-    vehicle = _build(VehicleConfig, vehicle_table, "[vehicle]", _CHECKS["vehicle"], source, base)
+    vehicle_table = doc.get("vehicle", {})  # `_build` checks that it is a table
+    vehicle = _build(VehicleConfig, vehicle_table, "[vehicle]", _CHECKS["vehicle"], source, VehicleConfig())
     wheels = doc.get("wheels", {})
     if not isinstance(wheels, dict):
         raise ConfigError(f"{source}: [wheels]: must be a table of wheels")
