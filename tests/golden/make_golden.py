@@ -1,0 +1,93 @@
+"""Writes the outputs of `process` that tests/python/test_golden.py compares against, bit for bit.
+
+They were written by the code before the package was laid out in layers (issue 13), so the test shows that the move
+changed no output. Run it again only when an output is meant to change, and say so in the commit:
+
+    .venv/bin/python tests/golden/make_golden.py
+
+Each case: a drive (two seeded simulated drives, made here by `simulate`, and the real drive `wid-trial10`), processed
+with `--no-plots`; `speeds.csv`, `odometry.csv`, `trajectory.csv` kept gzip-compressed, and `report.json` without the
+wall-clock figures (`timings`, the fusion's update times). The simulated drives' own files are kept as SHA-256 sums.
+"""
+
+from __future__ import annotations
+
+import gzip
+import hashlib
+import json
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+HERE = Path(__file__).resolve().parent
+SHARED_DATA = HERE.parents[2] / "shared" / "data"
+# name -> simulate arguments (None: a real drive under ../shared/data)
+CASES: dict[str, list[str] | None] = {
+    "sim-short-seed3": ["--scenario", "short", "--seed", "3"],
+    "sim-husky-seed1": ["--scenario", "husky-loop", "--seed", "1", "--duration-scale", "0.3", "--rate-hz", "400"],
+    "wid-trial10": None,
+}
+OUTPUTS = ("speeds.csv", "odometry.csv", "trajectory.csv")
+WALL_CLOCK = (("timings",), ("fusion", "update_ms"), ("fusion", "init_update_ms"))
+
+
+def cli(*args: str) -> None:
+    """Runs ``inertial-gateway ARGS`` in a fresh interpreter (as a user does); fails on a non-zero exit."""
+    subprocess.run([sys.executable, "-m", "inertial_gateway.cli", *args], check=True, capture_output=True)
+
+
+def drive_dir(name: str, work: Path) -> Path:
+    """The drive of case ``name``: simulated into ``work`` or the stored real drive."""
+    sim_args = CASES[name]
+    if sim_args is None:
+        return SHARED_DATA / name
+    out = work / name
+    cli("simulate", *sim_args, "--out", str(out))
+    return out
+
+
+def sha256_files(folder: Path) -> dict[str, str]:
+    """SHA-256 of every file in ``folder`` by name."""
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.iterdir()) if p.is_file()}
+
+
+def stable_report(path: Path, drive: Path) -> dict[str, Any]:
+    """report.json without its wall-clock figures, and with the drive folder's name instead of its path."""
+    report = json.loads(path.read_text())
+    for keys in WALL_CLOCK:
+        node = report
+        for k in keys[:-1]:
+            node = node.get(k, {})
+        node.pop(keys[-1], None)
+    if report.get("drive") == str(drive):
+        report["drive"] = drive.name
+    return report
+
+
+def process(drive: Path, out: Path) -> None:
+    """``process DRIVE --out OUT --no-plots`` with the defaults."""
+    cli("process", str(drive), "--out", str(out), "--no-plots", "--progress", "off")
+
+
+def main() -> int:
+    for name in CASES:
+        with tempfile.TemporaryDirectory() as tmp:
+            work = Path(tmp)
+            drive = drive_dir(name, work)
+            out = work / "out"
+            process(drive, out)
+            dest = HERE / name
+            dest.mkdir(exist_ok=True)
+            for f in OUTPUTS:
+                (dest / f"{f}.gz").write_bytes(gzip.compress((out / f).read_bytes(), mtime=0))
+            (dest / "report.json").write_text(json.dumps(stable_report(out / "report.json", drive), indent=1) + "\n")
+            if CASES[name] is not None:
+                (dest / "drive.sha256.json").write_text(json.dumps(sha256_files(drive), indent=1) + "\n")
+        print(f"wrote {dest}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
