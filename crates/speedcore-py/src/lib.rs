@@ -4,6 +4,7 @@ use pyo3::prelude::*;
 mod arrays;
 mod errors;
 mod estimators;
+mod inplane;
 mod pipeline;
 mod stream;
 mod wire;
@@ -14,6 +15,7 @@ fn speedcore(m: &Bound<'_, PyModule>) -> PyResult<()> {
     errors::register(m)?;
     wire::register(m)?;
     estimators::register(m)?;
+    inplane::register(m)?;
     pipeline::register(m)?;
     stream::register(m)?;
     Ok(())

@@ -9,6 +9,8 @@
 //!   covariance; the stream re-based across re-anchoring jumps, yaw unwrapped.
 //! - [`noise`], [`bias_init`], [`kalman_rate`], [`rls_rate`], [`odometry`]: the estimators of section III of
 //!   Shah et al. (static bias KF, eqs. 1-3; 2-state KF, eqs. 4-12; RLS, eqs. 13-14) and dead reckoning (eq. 16).
+//! - [`inplane`]: per-wheel vehicle yaw rate from the rim gyro's in-plane axes, the accelerometer giving up
+//!   (docs/inplane.md, eqs. I1-I15).
 #![forbid(unsafe_code)]
 
 pub mod error;
@@ -22,6 +24,7 @@ pub mod protocol;
 pub mod bias_init;
 pub mod clock;
 pub mod continuity;
+pub mod inplane;
 pub mod kalman_rate;
 pub mod noise;
 pub mod odometry;
