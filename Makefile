@@ -46,6 +46,7 @@ test-rust:
 
 test-python: develop
 	$(VENV)/bin/ruff check python tests bench
+	$(PY) -m mypy.stubtest inertial_gateway.speedcore
 	$(PY) -m pytest -q
 
 test-firmware: deps develop
@@ -59,9 +60,10 @@ lint: develop
 	cargo clippy --workspace --all-targets -- -D warnings
 	$(VENV)/bin/ruff check python tests bench
 	$(VENV)/bin/mypy python/inertial_gateway
+	$(PY) -m mypy.stubtest inertial_gateway.speedcore
 
 demo: deps develop
-	$(PY) -m inertial_gateway.demo --duration $(DURATION)
+	$(PY) -m inertial_gateway demo --duration $(DURATION)
 
 # the decoder's damage statistics (1M damaged frames: how often damage passes COBS + CRC-16) are a measurement,
 # kept beside its property tests as an ignored test and run here

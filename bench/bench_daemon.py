@@ -3,7 +3,7 @@ subscriber process, and the daemon's CPU use at full rates (2 wheels x 1660 Hz, 
 
 Set-up (all real, all on this machine): a writer process (tests/python/test_daemon_feed.py) writes the receiver
 frames of two wheel nodes (speedcore.FrameEncoder) and NMEA into pseudo-terminals in real time, logging the host
-time just before each frame's os.write; the daemon (``python -m inertial_gateway.daemon``, the real pipeline,
+time just before each frame's os.write; the daemon (``inertial-gateway run``, the real pipeline,
 fusion and recording) reads them with pyserial and publishes over Zenoh on 127.0.0.1; a subscriber process (Zenoh
 client) stamps every sample with time.time() on arrival. Both clocks are the same host CLOCK_REALTIME.
 
@@ -221,7 +221,7 @@ def run_once(
             else:
                 cfg = _config(tmp, port, wheels, gps, args.record, args.express, batch_s)
                 target = subprocess.Popen(
-                    [sys.executable, "-m", "inertial_gateway.daemon", "--config", str(cfg)],
+                    [sys.executable, "-m", "inertial_gateway", "run", "--config", str(cfg)],
                     env=env,
                     stderr=open(tmp / "daemon.err", "w"),  # noqa: SIM115
                 )

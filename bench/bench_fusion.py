@@ -92,7 +92,7 @@ def make_drive(n_fixes: int, seed: int = 1) -> dict[str, Any]:
 
 
 def _gn_timed(graph: Any, values: Any) -> tuple[float, int]:
-    """`fusion._gn`, timed, counting iterations."""
+    """`fusion.batch.gauss_newton`, timed, counting iterations."""
     t0 = time.perf_counter()
     err = graph.error(values)
     iters = 0

@@ -1,10 +1,10 @@
 """Offline processing speed: a one-hour, two-wheel drive at 1.66 kHz (11.95 million imu.csv rows, ~0.8 GB).
 
-Measured (wall clock, this machine): parsing imu.csv (`drive.read_imu`), the estimation pipeline
-(`pipeline.OdometryPipeline.run`: axle rate, standstill detection, BiasInit, KalmanRate, 100 Hz output, dead
+Measured (wall clock, this machine): parsing imu.csv (`interchange.read_imu`), the estimation pipeline
+(`pipeline.OdometryEstimator.run`: axle rate, standstill detection, BiasInit, KalmanRate, 100 Hz output, dead
 reckoning; per sample in Rust, speedcore.OdometryPipeline), and writing speeds.csv + odometry.csv. Target: parse +
 pipeline under 20 s. GTSAM fusion is not part of this figure (see bench_fusion.py). Beside it, the daemon's view: the
-cost of one `OdometryPipeline.feed` call on 10 ms chunks of both wheels (~33 samples, as the daemon feeds the pipeline
+cost of one `OdometryEstimator.feed` call on 10 ms chunks of both wheels (~33 samples, as the daemon feeds the pipeline
 at full rate), over the first minute of the drive; target under 15 us per call.
 
 The drive is generated once (synthetic, vectorised: stops every two minutes, cruising up to 8 m/s, gentle curves,
@@ -36,9 +36,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "python"))
 
-from inertial_gateway import drive as dv
+from inertial_gateway import interchange as dv
 from inertial_gateway.config import FilterConfig, VehicleConfig, WheelConfig, load_vehicle
-from inertial_gateway.pipeline import OdometryPipeline
+from inertial_gateway.pipeline import OdometryEstimator
 
 RATE_HZ = 1660.0
 RADIUS_M = 0.30
@@ -111,7 +111,7 @@ def feed_cost_us(
     vehicle: VehicleConfig, filt: FilterConfig, rates: dict[str, float], t: np.ndarray, w: np.ndarray, g: np.ndarray,
     seconds: float = 60.0,
 ) -> dict[str, float]:
-    """Per-call cost of `OdometryPipeline.feed` on consecutive 10 ms chunks of the first ``seconds`` of the drive
+    """Per-call cost of `OdometryEstimator.feed` on consecutive 10 ms chunks of the first ``seconds`` of the drive
     (each call timed alone; best of 3 passes for the mean)."""
     n = int(np.searchsorted(t, t[0] + seconds))
     edges = np.searchsorted(t[:n], np.arange(t[0], t[n - 1], 0.01))
@@ -119,7 +119,7 @@ def feed_cost_us(
     best = math.inf
     per_call = np.empty(len(chunks))
     for _ in range(3):
-        pipe = OdometryPipeline(vehicle, filt, rates)
+        pipe = OdometryEstimator(vehicle, filt, rates)
         for i, c in enumerate(chunks):
             t0 = time.perf_counter()
             pipe.feed(*c)
@@ -150,7 +150,7 @@ def baselines(path: Path, rows: int) -> dict[str, float]:
     tmp.write_bytes(header + body)
     t0 = time.perf_counter()
     dv.read_imu(tmp)
-    out["ours: drive.read_imu"] = (time.perf_counter() - t0) / rows
+    out["ours: interchange.read_imu"] = (time.perf_counter() - t0) / rows
     t0 = time.perf_counter()
     np.loadtxt(io.BytesIO(body), delimiter=",", usecols=(0, 2, 3, 4, 5, 6, 7))
     out["np.loadtxt (numeric columns only)"] = (time.perf_counter() - t0) / rows
@@ -191,7 +191,7 @@ def main() -> int:
     vehicle = load_vehicle(folder / "vehicle.toml")
     rates = imu.sample_rate_hz()
     t0 = time.perf_counter()
-    pipe = OdometryPipeline(vehicle, FilterConfig(kind=args.filter), rates)
+    pipe = OdometryEstimator(vehicle, FilterConfig(kind=args.filter), rates)
     out = pipe.run(imu.t, imu.wheel, imu.gyro_rad_s)
     pipeline_s = time.perf_counter() - t0
     rss_after_pipeline = _rss_mb()
@@ -209,12 +209,12 @@ def main() -> int:
     rows = len(imu)
     print(f"drive: {args.minutes:g} min, {rows} imu.csv rows ({size_mb:.0f} MB), {rates['left']:.1f} Hz per wheel")
     print(f"{'step':<34}{'seconds':>10}{'rows/s':>14}")
-    print(f"{'parse imu.csv (drive.read_imu)':<34}{parse_s:>10.2f}{rows / parse_s:>14.3g}")
+    print(f"{'parse imu.csv (interchange.read_imu)':<34}{parse_s:>10.2f}{rows / parse_s:>14.3g}")
     print(f"{'pipeline (' + args.filter + ', 100 Hz, eq. 16)':<34}{pipeline_s:>10.2f}{rows / pipeline_s:>14.3g}")
     print(f"{'parse + pipeline':<34}{parse_s + pipeline_s:>10.2f}   target < 20 s: "
           f"{'met' if parse_s + pipeline_s < 20 else 'NOT met'}")
     print(f"{'write speeds.csv + odometry.csv':<34}{write_s:>10.2f}   ({n_speed} + {n_odom} rows)")
-    print(f"OdometryPipeline.feed on 10 ms chunks: {feed_us['mean_us']:.1f} us per call mean, "
+    print(f"OdometryEstimator.feed on 10 ms chunks: {feed_us['mean_us']:.1f} us per call mean, "
           f"{feed_us['p99_us']:.1f} us p99 ({feed_us['samples_per_call']:.1f} samples per call; target < 15 us: "
           f"{'met' if feed_us['mean_us'] < 15 else 'NOT met'})")
     print(f"RSS after parse {rss_after_parse:.0f} MB, after pipeline {rss_after_pipeline:.0f} MB")
@@ -224,7 +224,7 @@ def main() -> int:
     base_rows = min(args.baseline_rows, rows)
     base = baselines(imu_path, base_rows)
     print(f"\nreaders on the first {base_rows} rows (time scaled to the {rows} rows of the drive):")
-    ours = base["ours: drive.read_imu"]
+    ours = base["ours: interchange.read_imu"]
     for name, per_row in base.items():
         print(f"  {name:<38}{per_row * rows:>8.1f} s   {per_row / ours:>5.1f}x ours")
     print(json.dumps({

@@ -8,13 +8,14 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import os
 import sys
 import time
 from typing import Any
 
 import psutil
+
+from .messages import json_safe
 
 
 class RateMeter:
@@ -37,36 +38,6 @@ class RateMeter:
         if t_last is None or t_host <= t_last:
             return None
         return count / (t_host - t_last)
-
-
-def finite_or_none(x: Any) -> Any:
-    """A JSON-safe number: NaN and infinities become None (JSON has no NaN)."""
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
-
-
-def json_safe(obj: Any) -> Any:
-    """Recursively convert numpy scalars/arrays, tuples and non-finite floats into plain JSON values."""
-    if isinstance(obj, dict):
-        return {str(k): json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [json_safe(v) for v in obj]
-    if hasattr(obj, "tolist"):  # numpy scalar or array
-        return json_safe(obj.tolist())
-    if isinstance(obj, float):
-        return finite_or_none(obj)
-    return obj
-
-
-def dumps_payload(payload: dict[str, Any]) -> bytes:
-    """The one JSON serialisation of output payloads (compact UTF-8), for Zenoh and the recording alike. Payloads
-    are JSON-safe by contract; one that is not (NaN, numpy values) is passed through `json_safe` first."""
-    try:
-        text = json.dumps(payload, separators=(",", ":"), allow_nan=False)
-    except (TypeError, ValueError):
-        text = json.dumps(json_safe(payload), separators=(",", ":"), allow_nan=False)
-    return text.encode()
 
 
 def name_os_thread(name: str) -> None:

@@ -133,9 +133,15 @@ class Heading:
         return {"kind": "heading", **asdict(self)}
 
 
-def wrap_angle(a: float) -> float:
-    """Wrap an angle in radians into [-pi, pi)."""
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
+@overload
+def wrap_angle(a: float) -> float: ...
+@overload
+def wrap_angle(a: npt.ArrayLike) -> npt.NDArray[np.float64]: ...
+def wrap_angle(a: Any) -> Any:
+    """Wrap angles in radians (a float, or element-wise an array) into [-pi, pi)."""
+    if isinstance(a, float):
+        return (a + math.pi) % (2.0 * math.pi) - math.pi
+    return (np.asarray(a) + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def compass_to_enu(heading_deg: float) -> float:
@@ -175,6 +181,17 @@ def gps_to_utc(week: int, tow_s: float) -> float:
         if t_gps - n >= start:
             leap = n
     return t_gps - leap
+
+
+def utc_to_gps(t_utc_s: float) -> tuple[int, float]:
+    """POSIX UTC seconds -> GPS week and time of week in seconds (inverse of `gps_to_utc`)."""
+    leap = 0
+    for start, n in _GPS_UTC_LEAPS:
+        if t_utc_s >= start:
+            leap = n
+    t_gps = t_utc_s + leap - GPS_EPOCH_POSIX
+    week = int(t_gps // 604800)
+    return week, t_gps - week * 604800.0
 
 
 def _tod_seconds(t: _dt.time) -> float:

@@ -86,6 +86,8 @@ class GpsData:
     source: str = "gps.csv"
     rows_no_fix: int = 0
     notes: list[str] = field(default_factory=list)
+    east_m: F64 | None = None  # UTM easting of each fix (m), filled by the caller (the fusion needs it)
+    north_m: F64 | None = None  # UTM northing (m), same zone
 
     def __len__(self) -> int:
         return int(self.t.size)

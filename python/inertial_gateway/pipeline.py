@@ -4,7 +4,7 @@ The per-sample work runs in Rust (`speedcore.WheelPipeline`, `speedcore.Odometry
 crates/speedcore/src/pipeline.rs); this module turns the configuration into their settings and their numpy
 columns into the dataclasses below.
 
-Per wheel (`WheelPipeline`):
+Per wheel (`WheelEstimator`):
 
 1. the signed axle-axis rate of the 3-axis rim gyro (vehicle.toml ``axle_axis``, as `speedcore.axle_rate`);
 2. standstill detection: the 3-axis gyro is quiet over the trailing ``filt.standstill_window_s`` (at the start of the
@@ -30,7 +30,7 @@ Per wheel (`WheelPipeline`):
 Samples whose time does not increase, or whose time or gyro values are not finite, are dropped (counted in
 ``diagnostics()["dropped_non_increasing"]``).
 
-Both wheels (`OdometryPipeline`): each wheel's cumulative distance (the same integral times the radius) is
+Both wheels (`OdometryEstimator`): each wheel's cumulative distance (the same integral times the radius) is
 interpolated onto the common grid t_j, and the increments feed dead reckoning (`speedcore.DeadReckoning`, eq. 16).
 
 Radio gaps: a wheel's sample interval longer than `GAP_BRIDGE_S` is not bridged: the wheel's distance is held over it
@@ -147,7 +147,7 @@ class OdometryBatch:
 
 @dataclass
 class OdometryOutput:
-    """What one `OdometryPipeline.feed` call completed: per-wheel speeds and dead reckoning."""
+    """What one `OdometryEstimator.feed` call completed: per-wheel speeds and dead reckoning."""
 
     speeds: dict[str, SpeedBatch]
     odom: OdometryBatch
@@ -227,7 +227,7 @@ def _wheel_diagnostics(core: dict[str, Any], filt: FilterConfig, radius_m: float
 # ---------------------------------------------------------------------------------------------------- one wheel
 
 
-class WheelPipeline:
+class WheelEstimator:
     """Per-wheel estimation: axle rate, standstill, bias initialisation, rate filter, output averaging.
 
     ``feed(t_s, gyro_rad_s)`` takes samples on the common (host) clock in seconds and (N, 3) rad/s, and returns the
@@ -262,7 +262,7 @@ class WheelPipeline:
 # ---------------------------------------------------------------------------------------------------- both wheels
 
 
-class OdometryPipeline:
+class OdometryEstimator:
     """Both wheels and dead reckoning (eq. 16) on the common output grid.
 
     ``feed(t_s, wheel_index, gyro_rad_s)`` takes interleaved samples of both wheels (wheel_index 0 left, 1 right).

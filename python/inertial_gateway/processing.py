@@ -1,6 +1,6 @@
-"""``inertial-gateway process DRIVE --out OUT``: offline processing of a drive in the interchange layout.
+"""Offline processing of a drive in the interchange layout (the library of ``inertial-gateway process``).
 
-Reads the drive (`drive`), runs the same estimation code as the daemon (`pipeline.OdometryPipeline`), anchors dead
+Reads the drive (`interchange`), runs the same estimation code as the daemon (`pipeline.OdometryEstimator`), anchors dead
 reckoning at the first valid GPS fix (UTM, zone chosen at that fix) and the first heading, fuses odometry, GPS and
 heading with GTSAM (`fusion`, online fixed-lag smoother or the paper's batch graph), and writes ``speeds.csv``,
 ``odometry.csv``, ``trajectory.csv`` and ``report.json`` (plus plots and ``report.html``, see `report`).
@@ -17,7 +17,6 @@ When the drive has ``truth.csv``, the report scores the run (definitions in `sco
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
@@ -31,8 +30,9 @@ import numpy as np
 import numpy.typing as npt
 
 from . import __version__
-from .config import WHEEL_NAMES, ConfigError, FilterConfig, FusionConfig, GatewayConfig, VehicleConfig, load_gateway
-from .drive import (
+from .config import WHEEL_NAMES, FilterConfig, FusionConfig, GatewayConfig, VehicleConfig, load_gateway
+from .gnss import wrap_angle
+from .interchange import (
     Drive,
     DriveError,
     GpsData,
@@ -43,7 +43,7 @@ from .drive import (
     write_speeds,
     write_trajectory,
 )
-from .pipeline import OdometryBatch, OdometryOutput, OdometryPipeline
+from .pipeline import OdometryBatch, OdometryEstimator, OdometryOutput
 
 F64 = npt.NDArray[np.float64]
 
@@ -98,10 +98,6 @@ def _truth_at(truth: TruthData, t: F64) -> tuple[F64, F64, npt.NDArray[np.bool_]
     return np.interp(t, truth.t, truth.x_m), np.interp(t, truth.t, truth.y_m), inside
 
 
-def _wrap(a: Any) -> Any:
-    return (np.asarray(a) + math.pi) % (2 * math.pi) - math.pi
-
-
 def score_speed(out: OdometryOutput, truth: TruthData) -> dict[str, Any]:
     """Per wheel: RMSE of the output speed against truth (interpolated at the output times inside the truth span),
     and that RMSE in % of the mean true wheel speed over the samples where the true speed exceeds 0.1 m/s."""
@@ -132,7 +128,7 @@ def _align_to(odom: OdometryBatch, x0: float, y0: float, yaw0: float) -> tuple[F
     c, s = math.cos(d), math.sin(d)
     dx = odom.x_m - odom.x_m[0]
     dy = odom.y_m - odom.y_m[0]
-    return x0 + c * dx - s * dy, y0 + s * dx + c * dy, _wrap(odom.yaw_enu + d)
+    return x0 + c * dx - s * dy, y0 + s * dx + c * dy, wrap_angle(odom.yaw_enu + d)
 
 
 def score_track(t: F64, x: F64, y: F64, truth: TruthData) -> dict[str, Any]:
@@ -161,7 +157,7 @@ def _yaw_rmse_deg(t: F64, yaw: F64, truth: TruthData) -> float:
     if not inside.any():
         return math.nan
     ty = np.interp(t[inside], truth.t, np.unwrap(truth.yaw_enu))
-    return math.degrees(_rmse(_wrap(yaw[inside] - ty)))
+    return math.degrees(_rmse(wrap_angle(yaw[inside] - ty)))
 
 
 def score_against_truth(
@@ -239,7 +235,7 @@ def run_pipeline(
     for w in WHEEL_NAMES:
         if not math.isfinite(rates[w]):
             raise DriveError(drive.path / "imu.csv", None, f"wheel '{w}' has fewer than 2 samples")
-    pipe = OdometryPipeline(vehicle, filt, rates)
+    pipe = OdometryEstimator(vehicle, filt, rates)
     pipe.set_origin(*origin)
     out = pipe.run(drive.imu.t, drive.imu.wheel, drive.imu.gyro_rad_s, progress=progress)
     return out, pipe.diagnostics(), rates
@@ -248,22 +244,17 @@ def run_pipeline(
 def run_fusion(
     out: OdometryOutput,
     gps: GpsData,
-    east: F64,
-    north: F64,
     heading: HeadingData | None,
     cfg: FusionConfig,
     track_width_m: float,
 ) -> tuple[dict[str, F64], dict[str, Any]]:
     """Fused trajectory (arrays t, x_m, y_m, yaw_enu) and the fusion's diagnostics: `fusion.fuse` (online: the
-    drive replayed through `OnlineFusion` in time order, one pose per fix; paper: the batch graph). Calibration is
-    done before, in the pipeline (see `process_loaded`), so the fusion gets ``calibrate = False``."""
+    drive replayed through `OnlineFusion` in time order, one pose per fix; paper: the batch graph). ``gps`` carries
+    the fixes in UTM metres (``east_m``, ``north_m``). Calibration is done before, in the pipeline (see
+    `process_loaded`), so the fusion gets ``calibrate = False``."""
     from . import fusion
 
-    res = fusion.fuse(
-        out.odom, gps.t, east, north, gps.hdop,
-        heading.t if heading is not None else None, heading.yaw_enu if heading is not None else None,
-        dataclasses.replace(cfg, calibrate=False), track_width_m, gps_fix=gps.fix,
-    )
+    res = fusion.fuse(out.odom, gps, heading, dataclasses.replace(cfg, calibrate=False), track_width_m)
     traj = {k: np.asarray(res[k], dtype=np.float64) for k in ("t", "x_m", "y_m", "yaw_enu")}
     diag = res.get("diagnostics") or {}
     return traj, diag
@@ -348,6 +339,7 @@ def process_loaded(
         raise DriveError(drive.path / gps.source, None, "no valid GPS fix: cannot anchor the drive")
     yaw0, yaw_source = initial_yaw(drive.heading, gps.t, east, north)
     origin = (float(east[0]), float(north[0]), yaw0)
+    gps_utm = dataclasses.replace(gps, east_m=east, north_m=north)  # the fixes as the fusion takes them
 
     show = progress if progress is not None else len(drive.imu) >= PROGRESS_MIN_SAMPLES
     t0 = time.perf_counter()
@@ -363,12 +355,7 @@ def process_loaded(
         from . import fusion
 
         t0 = time.perf_counter()
-        h = drive.heading
-        calibration = dict(fusion.calibrate(
-            result.odom, gps.t, east, north, gps.hdop,
-            h.t if h is not None else None, h.yaw_enu if h is not None else None,
-            vehicle.track_width_m, fcfg, gps_fix=gps.fix,
-        ))
+        calibration = dict(fusion.calibrate(result.odom, gps_utm, drive.heading, vehicle.track_width_m, fcfg))
         timings["calibrate_s"] = time.perf_counter() - t0
         calibration["applied"] = bool(calibration.get("reliable", False))
         if calibration["applied"]:
@@ -382,7 +369,7 @@ def process_loaded(
             timings["pipeline_calibrated_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    trajectory, fusion_diag = run_fusion(result, gps, east, north, drive.heading, fcfg, vehicle.track_width_m)
+    trajectory, fusion_diag = run_fusion(result, gps_utm, drive.heading, fcfg, vehicle.track_width_m)
     timings["fusion_s"] = time.perf_counter() - t0
     fixes_used, rejected = _fusion_counts(fusion_diag)
 
@@ -453,81 +440,3 @@ def process_loaded(
 
         write_html(out, report)
     return report
-
-
-# ---------------------------------------------------------------------------------------------------- CLI
-
-
-def add_process_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of ``inertial-gateway process``."""
-    parser.add_argument("drive", help="drive folder (interchange layout: imu.csv, gps.csv, vehicle.toml, ...)")
-    parser.add_argument("--out", required=True, help="output folder (speeds.csv, odometry.csv, trajectory.csv, ...)")
-    parser.add_argument("--filter", choices=("kf", "rls"), default=None, help="rate filter (default: config, kf)")
-    parser.add_argument("--mode", choices=("online", "paper"), default=None,
-                        help="fusion: online fixed-lag smoother or the paper's batch graph (default: config, online)")
-    parser.add_argument("--config", default=None, help="gateway.toml for [filter] and [fusion] settings")
-    parser.add_argument("--calibrate", action="store_true", default=None,
-                        help="estimate wheel radius scales and track width from GPS, then re-run with them")
-    parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots and report.html")
-    parser.add_argument("--progress", choices=("auto", "on", "off"), default="auto", help="progress bar on stderr")
-
-
-def _summary(report: dict[str, Any]) -> str:
-    lines = [
-        (f"processed {report['drive']}: {report['counts']['imu_rows']} IMU rows, "
-         f"{report['counts']['gps_fixes']} GPS fixes, in {report['timings']['total_s']:.2f} s")
-    ]
-    acc = report.get("accuracy")
-    if acc:
-        sp = acc["speed"]
-        lines.append("speed RMSE: " + ", ".join(
-            f"{w} {sp[w]['rmse_m_s']:.4f} m/s ({sp[w]['rmse_pct_of_mean_speed']:.2f} % of mean)" for w in WHEEL_NAMES))
-        dr = acc.get("dead_reckoning")
-        if dr:
-            ta = dr["truth_aligned"]
-            lines.append(f"dead reckoning (truth-aligned): final {ta['final_error_m']:.2f} m "
-                         f"({ta['final_error_pct_of_path']:.2f} % of {ta['path_length_m']:.0f} m), "
-                         f"RMSE {ta['rmse_m']:.2f} m ({ta['rmse_pct_of_path']:.2f} %)")
-            an = dr["anchored"]
-            lines.append(f"dead reckoning (anchored at GPS + heading): RMSE {an['rmse_m']:.2f} m")
-        if "fused" in acc:
-            lines.append(f"fused RMSE {acc['fused']['rmse_m']:.2f} m vs raw GPS {acc['raw_gps']['rmse_m']:.2f} m")
-    lines += [f"note: {n}" for n in report.get("notes", [])]
-    cal = report.get("calibration")
-    if cal:
-        def num(key: str, fmt: str, scale: float = 1.0) -> str:
-            v = cal.get(key)
-            return format(scale * v, fmt) if isinstance(v, (int, float)) and math.isfinite(v) else "n/a"
-
-        found = (f"radius scales left {num('radius_scale_left', '.4f')} +- {num('sigma_radius_scale_left', '.2f', 100)}"
-                 f" %, right {num('radius_scale_right', '.4f')} +- {num('sigma_radius_scale_right', '.2f', 100)} %, "
-                 f"track {num('track_width_m', '.3f')} +- {num('sigma_track_width_m', '.3f')} m")
-        lines.append(f"calibration applied: {found}" if cal.get("applied") else
-                     f"calibration NOT applied (not reliable: radius sigma over 0.5 % or track over 3 %; a longer "
-                     f"drive with turns and straights helps): {found}")
-    return "\n".join(lines)
-
-
-def main_process(args: argparse.Namespace) -> int:
-    """``inertial-gateway process``: 0 on success, 2 on a bad drive or configuration."""
-    progress = {"auto": None, "on": True, "off": False}[args.progress]
-    try:
-        Path(args.out).mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        print(f"process: --out {args.out}: cannot create the output folder: {exc.strerror or exc}", file=sys.stderr)
-        return 2
-    try:
-        report = process_drive(
-            args.drive, args.out, filter_kind=args.filter, mode=args.mode, config=args.config,
-            calibrate=args.calibrate, plots=not args.no_plots, progress=progress,
-        )
-    except (DriveError, ConfigError) as exc:
-        print(f"process: {exc}", file=sys.stderr)
-        return 2
-    except OSError as exc:  # writing the outputs: disk full, permissions
-        print(f"process: {exc.filename or args.out}: cannot write: {exc.strerror or exc}", file=sys.stderr)
-        return 2
-    print(_summary(report))
-    plots = ", the plots (*.png) and report.html" if not args.no_plots else ""
-    print(f"wrote {args.out}/speeds.csv, odometry.csv, trajectory.csv, report.json{plots}")
-    return 0

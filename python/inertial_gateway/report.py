@@ -24,7 +24,7 @@ import numpy.typing as npt
 from .config import WHEEL_NAMES
 
 if TYPE_CHECKING:  # pragma: no cover
-    from .drive import Drive
+    from .interchange import Drive
     from .pipeline import OdometryOutput
 
 F64 = npt.NDArray[np.float64]

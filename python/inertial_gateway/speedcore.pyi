@@ -6,15 +6,50 @@ release the GIL from 4096 samples up and the decoder from 16 KiB; `axle_rate`, `
 `DrContinuity.process` keep it.
 """
 
-from typing import Any, TypeAlias
+from typing import Any, Self, TypeAlias, final
 
 import numpy as np
 import numpy.typing as npt
 
-F64: TypeAlias = npt.NDArray[np.float64]
+_F64: TypeAlias = npt.NDArray[np.float64]
+
+__all__ = [
+    "PIPELINE_CONSTANTS",
+    "PROTOCOL_TABLES",
+    "PROTOCOL_VERSION",
+    "STREAM_CONSTANTS",
+    "BiasInit",
+    "ClockSync",
+    "DeadReckoning",
+    "DrContinuity",
+    "FrameDecoder",
+    "FrameEncoder",
+    "FrameError",
+    "GyroNoise",
+    "InPlaneYaw",
+    "KalmanRate",
+    "MonotonicMapper",
+    "OdometryPipeline",
+    "ParameterError",
+    "RlsRate",
+    "SpeedcoreError",
+    "WheelPipeline",
+    "WheelStream",
+    "__version__",
+    "axle_rate",
+    "crc16_ccitt",
+    "encode_receiver_status",
+    "inplane_yaw_offline",
+    "preintegrate",
+    "step_noise",
+]
 
 __version__: str
 PROTOCOL_VERSION: int
+PROTOCOL_TABLES: dict[str, Any]
+"""The sensor tables of the radio packet's ``cfg`` byte (docs/protocol.md): ``GYRO_FULL_SCALES`` and
+``ACCEL_FULL_SCALES`` as lists of (code, range in dps or g, sensitivity in mdps or mg per LSB), ``OUTPUT_DATA_RATES``
+as (code, Hz), ``MAX_GYRO_SAMPLES`` (gyro samples per packet)."""
 
 class SpeedcoreError(Exception):
     """Base of every error raised by speedcore."""
@@ -27,6 +62,7 @@ class ParameterError(SpeedcoreError):
 
 # --------------------------------------------------------------------------------------------- wire protocol
 
+@final
 class FrameDecoder:
     """Streaming decoder of the receiver's serial stream (docs/protocol.md).
 
@@ -37,7 +73,7 @@ class FrameDecoder:
     larger chunk still decodes completely (the buffers grow for that call, then shrink back).
     """
 
-    def __init__(self, max_samples_per_feed: int = 1 << 20) -> None: ...
+    def __new__(cls, max_samples_per_feed: int = 1 << 20) -> Self: ...
     def feed(self, data: bytes | bytearray | memoryview) -> dict[str, npt.NDArray[Any]]:
         """Decode a chunk (the GIL is released for chunks of 16 KiB or more). Returns numpy columns of the
         samples completed by this chunk:
@@ -72,13 +108,14 @@ class FrameDecoder:
     def reset(self) -> None:
         """Forget partial frames and per-node state (counters are kept)."""
 
+@final
 class FrameEncoder:
     """Encodes one wheel node's packets into receiver serial frames (for the simulator and tests).
 
     Raises FrameError for a node id outside 0..15 or a full scale / rate not in the protocol's tables.
     """
 
-    def __init__(self, node: int, gyro_fs_dps: int = 2000, accel_fs_g: int = 16, odr_hz: int = 1660) -> None: ...
+    def __new__(cls, node: int, gyro_fs_dps: int = 2000, accel_fs_g: int = 16, odr_hz: int = 1660) -> Self: ...
     @property
     def seq(self) -> int:
         """The sequence number the next packet carries (settable, to simulate resets or the 16-bit wrap)."""
@@ -123,6 +160,7 @@ def crc16_ccitt(data: bytes | bytearray | memoryview) -> int:
 # Invalid parameters (non-finite, out of range, wrong shape or length) raise ParameterError naming the parameter.
 # Inputs are array-likes (float64 arrays are read without a copy); outputs are new float64 arrays.
 
+@final
 class GyroNoise:
     """Physical gyro noise model. Presets from datasheets: ``GyroNoise.lsm6ds33()``, ``GyroNoise.l3gd20h()``.
 
@@ -130,9 +168,8 @@ class GyroNoise:
     bias instability and rate random walk are typical consumer-MEMS values (not in the datasheets; assumed).
     """
 
-    def __init__(
-        self, noise_density_dps_rthz: float, bias_instability_dps: float, rate_random_walk_dps_per_s_rthz: float
-    ) -> None: ...
+    def __new__(cls, noise_density_dps_rthz: float, bias_instability_dps: float, rate_random_walk_dps_per_s_rthz: float
+    ) -> Self: ...
     @staticmethod
     def lsm6ds33() -> GyroNoise: ...
     @staticmethod
@@ -149,6 +186,7 @@ class GyroNoise:
         """Per-sample variance of the bias increment, (rad/s)^2: ``(K^2 + 2 B^2 / 100 s) / fs`` (rate random walk
         plus a Gauss-Markov surrogate of bias instability with a 100 s correlation time)."""
 
+@final
 class BiasInit:
     """Static bias initialisation, paper eqs. 1-3 (Lakshminarayan & Rao): run on 3-axis samples while still.
 
@@ -157,26 +195,27 @@ class BiasInit:
     slowly; see crates/speedcore/src/bias_init.rs for why).
     """
 
-    def __init__(
-        self,
+    def __new__(
+        cls,
         noise: GyroNoise,
         sample_rate_hz: float,
         initial_bias_rad_s: npt.ArrayLike | None = None,
         pseudo_only: bool = False,
-    ) -> None: ...
+    ) -> Self: ...
     def update(self, gyro_rad_s: npt.ArrayLike) -> None: ...
-    def process(self, gyro_rad_s: npt.ArrayLike) -> F64:
+    def process(self, gyro_rad_s: npt.ArrayLike) -> _F64:
         """Batch of (N, 3) samples; returns the bias estimate after each sample, (N, 3)."""
     @property
-    def bias_rad_s(self) -> F64: ...
+    def bias_rad_s(self) -> _F64: ...
     @property
-    def covariance(self) -> F64: ...
+    def covariance(self) -> _F64: ...
     @property
     def count(self) -> int: ...
     @property
     def pseudo_only(self) -> bool: ...
     def reset(self) -> None: ...
 
+@final
 class KalmanRate:
     """2-state Kalman filter on [omega, b] (paper eqs. 4-12): steady-state gain from the Riccati iteration of
     eqs. 6-8, then the discretised continuous-time filter of eqs. 9-12.
@@ -185,13 +224,13 @@ class KalmanRate:
     the tiny ``q_bias`` share of the innovation: set it at standstill with ``set_bias`` (from ``BiasInit``).
     """
 
-    def __init__(
-        self,
+    def __new__(
+        cls,
         sample_rate_hz: float,
         noise: GyroNoise,
         q_omega: float | None = None,
         initial_bias_rad_s: float = 0.0,
-    ) -> None: ...
+    ) -> Self: ...
     @staticmethod
     def steady_state_gain(q_omega: float, q_bias: float, r: float, iterations: int = 100000) -> tuple[float, float]:
         """Eqs. 6-8 iterated offline (F = I, from P = 0): returns K_s = (k1, k2). ParameterError if it has not
@@ -208,17 +247,18 @@ class KalmanRate:
     def variances(self) -> tuple[float, float, float]:
         """(q_omega, q_bias, r) of eq. 5."""
     @property
-    def discrete_system(self) -> tuple[F64, F64]:
+    def discrete_system(self) -> tuple[_F64, _F64]:
         """(A (2, 2), B (2,)) of eqs. 10-11: X_{k+1} = A X_k + B z_k."""
     @property
     def state(self) -> tuple[float, float]:
         """(omega_rad_s, bias_rad_s) now."""
     def update(self, z_rad_s: float) -> tuple[float, float]:
         """One sample of the axle gyro; returns (omega_rad_s, bias_rad_s)."""
-    def process(self, z_rad_s: npt.ArrayLike) -> tuple[F64, F64]: ...
+    def process(self, z_rad_s: npt.ArrayLike) -> tuple[_F64, _F64]: ...
     def set_bias(self, bias_rad_s: float) -> None:
         """Sets the bias keeping omega + b, so the rate estimate moves by the opposite amount at once."""
 
+@final
 class RlsRate:
     """Recursive least squares with forgetting factor (paper eqs. 13-14), regressor x_n = [n, yhat_{n-1} - y_n].
 
@@ -229,9 +269,9 @@ class RlsRate:
     dynamics), 0.99 is 60 ms.
     """
 
-    def __init__(self, forgetting: float = 0.999, initial_bias_rad_s: float = 0.0, p0: float = 1.0) -> None: ...
+    def __new__(cls, forgetting: float = 0.999, initial_bias_rad_s: float = 0.0, p0: float = 1.0) -> Self: ...
     def update(self, z_rad_s: float) -> tuple[float, float]: ...
-    def process(self, z_rad_s: npt.ArrayLike) -> tuple[F64, F64]: ...
+    def process(self, z_rad_s: npt.ArrayLike) -> tuple[_F64, _F64]: ...
     def set_bias(self, bias_rad_s: float) -> None: ...
     @property
     def state(self) -> tuple[float, float]:
@@ -244,7 +284,7 @@ class RlsRate:
     def covariance_guards(self) -> int:
         """How often the covariance wind-up / definiteness guard has acted."""
 
-def axle_rate(gyro_rad_s: npt.ArrayLike, axle_axis: str) -> F64:
+def axle_rate(gyro_rad_s: npt.ArrayLike, axle_axis: str) -> _F64:
     """The signed axle-axis component of (N, 3) samples; ``axle_axis`` is one of +x -x +y -y +z -z."""
 
 def preintegrate(
@@ -256,7 +296,7 @@ def preintegrate(
     floor_m: float,
     floor_rad: float,
     yaw_rad_rtm: float,
-) -> tuple[tuple[float, float, float], F64]:
+) -> tuple[tuple[float, float, float], _F64]:
     """Dead-reckoning poses of one interval (yaw continuous) pre-integrated into the relative pose of its end
     points (dx, dy, dtheta wrapped to (-pi, pi]) and its 3x3 covariance (the fusion's odometry noise: ``frac`` of
     each step component, random-walk floors in m/sqrt(s) and rad/sqrt(s), yaw noise in rad/sqrt(m)); fewer than
@@ -272,17 +312,18 @@ def step_noise(
     floor_m: float,
     floor_rad: float,
     yaw_rad_rtm: float,
-) -> tuple[F64, F64]:
+) -> tuple[_F64, _F64]:
     """The body-frame increments (dx, dy, dtheta) between successive dead-reckoning poses, shape (N-1, 3), and
     their variances under the noise model of `preintegrate`, whose fraction is taken of each interval's total
     (``interval``: the interval of each step, non-negative integers; None: one interval)."""
 
+@final
 class DrContinuity:
     """The dead-reckoning stream as the fusion takes it: samples not newer than the newest or not finite are
     dropped, a jump of the given poses that the wheel distances do not explain (re-anchoring) is removed by
     re-basing onto the eq. 16 step, yaw is unwrapped; independent of the chunking."""
 
-    def __init__(self, track_width_m: float) -> None: ...
+    def __new__(cls, track_width_m: float) -> Self: ...
     def process(
         self,
         t: npt.ArrayLike,
@@ -291,19 +332,20 @@ class DrContinuity:
         yaw: npt.ArrayLike,
         s_left_m: npt.ArrayLike,
         s_right_m: npt.ArrayLike,
-    ) -> tuple[npt.NDArray[np.bool_], tuple[F64, F64, F64]]:
+    ) -> tuple[npt.NDArray[np.bool_], tuple[_F64, _F64, _F64]]:
         """(keep mask, x, y, yaw unwrapped of the kept samples)."""
     @property
     def rebases(self) -> int: ...
     @property
     def dropped(self) -> int: ...
 
+@final
 class DeadReckoning:
     """Differential dead reckoning, paper eq. 16 (midpoint heading); yaw kept wrapped to (-pi, pi]."""
 
-    def __init__(self, track_width_m: float, x_m: float = 0.0, y_m: float = 0.0, yaw_rad: float = 0.0) -> None: ...
+    def __new__(cls, track_width_m: float, x_m: float = 0.0, y_m: float = 0.0, yaw_rad: float = 0.0) -> Self: ...
     def update(self, ds_left_m: float, ds_right_m: float) -> tuple[float, float, float]: ...
-    def process(self, ds_left_m: npt.ArrayLike, ds_right_m: npt.ArrayLike) -> tuple[F64, F64, F64]:
+    def process(self, ds_left_m: npt.ArrayLike, ds_right_m: npt.ArrayLike) -> tuple[_F64, _F64, _F64]:
         """Integrates increments; returns x, y, yaw after each step."""
     def reset(self, x_m: float, y_m: float, yaw_rad: float) -> None: ...
     @property
@@ -323,6 +365,7 @@ PIPELINE_CONSTANTS: dict[str, float]
 INITIAL_BIAS_MAX_RAD_S, RLS_REFERENCE_RATE_HZ, GAP_FACTOR, WINDOW_SPAN_FACTOR, QUANT_RAD_S, MAX_LISTED,
 MAX_HELD_GAP_S, MAX_ABS_TIME_S)."""
 
+@final
 class WheelPipeline:
     """One wheel's streaming estimation (see pipeline.py steps 1-5).
 
@@ -331,8 +374,8 @@ class WheelPipeline:
     at 1660 Hz, rescaled to ``sample_rate_hz``). Raises ParameterError for invalid settings.
     """
 
-    def __init__(
-        self,
+    def __new__(
+        cls,
         axle_axis: str,
         radius_m: float,
         sample_rate_hz: float,
@@ -344,8 +387,8 @@ class WheelPipeline:
         standstill_window_s: float = 1.0,
         standstill_threshold_rad_s: float = 0.05,
         bias_init_min_s: float = 2.0,
-    ) -> None: ...
-    def feed(self, t_s: npt.ArrayLike, gyro_rad_s: npt.ArrayLike) -> tuple[F64, F64, F64, F64]:
+    ) -> Self: ...
+    def feed(self, t_s: npt.ArrayLike, gyro_rad_s: npt.ArrayLike) -> tuple[_F64, _F64, _F64, _F64]:
         """Samples (t (N,) s, gyro (N, 3) rad/s); samples whose time does not increase or with non-finite values
         are dropped. Returns the outputs completed: (t, omega_rad_s, bias_rad_s, speed_m_s). ParameterError if the
         lengths differ."""
@@ -358,15 +401,16 @@ class WheelPipeline:
     def rls_forgetting_per_sample(self) -> float | None:
         """The RLS forgetting factor per sample at this wheel's rate (None for "kf")."""
 
+@final
 class OdometryPipeline:
     """Both wheels (copies of two fresh WheelPipeline objects, same output rate) and dead reckoning (eq. 16) on the
     common grid t_j = j / output rate."""
 
-    def __init__(self, left: WheelPipeline, right: WheelPipeline, track_width_m: float) -> None: ...
+    def __new__(cls, left: WheelPipeline, right: WheelPipeline, track_width_m: float) -> Self: ...
     def feed(
         self, t_s: npt.ArrayLike, wheel_index: npt.ArrayLike, gyro_rad_s: npt.ArrayLike
     ) -> tuple[
-        tuple[F64, F64, F64, F64], tuple[F64, F64, F64, F64], tuple[F64, F64, F64, F64, F64, F64, F64, F64]
+        tuple[_F64, _F64, _F64, _F64], tuple[_F64, _F64, _F64, _F64], tuple[_F64, _F64, _F64, _F64, _F64, _F64, _F64, _F64]
     ]:
         """Interleaved samples of both wheels (``wheel_index`` uint8: 0 left, 1 right). Returns what they completed:
         left and right speeds as (t, omega_rad_s, bias_rad_s, speed_m_s) and odometry as (t, x_m, y_m, yaw_enu,
@@ -385,19 +429,19 @@ class OdometryPipeline:
 
 # ------------------------------------------------------------------------------------ clocks and wheel stream
 
+@final
 class ClockSync:
     """Online lower-envelope estimate of ``t_host = a + (1 + d) * t_node`` for one clock from (arrival host time,
     newest node sample time) pairs (crates/speedcore/src/clock.rs; timesync.ClockSync wraps it). ParameterError
     unless bin_s > 0, window_s >= 2 bin_s, reset_threshold_s > 0, max_drift > 0."""
 
-    def __init__(
-        self, bin_s: float = 1.0, window_s: float = 30.0, reset_threshold_s: float = 0.5, max_drift: float = 500e-6
-    ) -> None: ...
+    def __new__(cls, bin_s: float = 1.0, window_s: float = 30.0, reset_threshold_s: float = 0.5, max_drift: float = 500e-6
+    ) -> Self: ...
     def update(self, t_host: float, t_node_s: float) -> None:
         """Add one pair (a pair far off the line restarts the estimate, counted in ``resets``)."""
     def map(self, t_node_s: float) -> float:
         """Host time of a node time with the current line (RuntimeError before the first pair)."""
-    def map_array(self, t_node_s: npt.ArrayLike) -> F64:
+    def map_array(self, t_node_s: npt.ArrayLike) -> _F64:
         """Host times of node times with the current line (RuntimeError before the first pair)."""
     @property
     def fit(self) -> tuple[float, float, float] | None:
@@ -414,15 +458,16 @@ class ClockSync:
     def state(self) -> dict[str, Any]:
         """offset_s (at the newest node time), drift_ppm, bins, jitter_s, pairs, resets."""
 
+@final
 class MonotonicMapper:
     """Maps one source's node times through ``sync`` (shared, not copied) so that they never go back: a time that
     would is held at the previous one plus ``min_step_s`` (counted in ``clamped``); a restart of ``sync`` forgets
     the order."""
 
-    def __init__(self, sync: ClockSync, min_step_s: float = 1e-6) -> None: ...
+    def __new__(cls, sync: ClockSync, min_step_s: float = 1e-6) -> Self: ...
     def update(self, t_host: float, t_node_s: float) -> None:
         """``sync.update`` plus the order bookkeeping."""
-    def map_array(self, t_node_s: npt.ArrayLike) -> F64:
+    def map_array(self, t_node_s: npt.ArrayLike) -> _F64:
         """Host times of node times in stream order (RuntimeError before the first pair)."""
     @property
     def sync(self) -> ClockSync: ...
@@ -431,11 +476,12 @@ class MonotonicMapper:
     @property
     def min_step_s(self) -> float: ...
 
-SpeedRow: TypeAlias = tuple[float | None, float | None, float | None, float | None, int]
-OdometryRow: TypeAlias = tuple[
+_SpeedRow: TypeAlias = tuple[float | None, float | None, float | None, float | None, int]
+_OdometryRow: TypeAlias = tuple[
     float | None, float | None, float | None, float | None, float | None, float | None, float | None, float | None
 ]
 
+@final
 class WheelStream:
     """The daemon's wheel path per serial chunk (crates/speedcore/src/stream.rs): frame decoder, one clock mapper
     per wheel node (ClockSync defaults, min step 1 us), gap/reset/status bookkeeping, and ``pipeline`` fed with
@@ -444,12 +490,11 @@ class WheelStream:
     fed. ``publish_batch_s`` > 0 holds the outputs until a chunk completes one at least that much sample time
     after the previous release. Outputs are a pure function of the (t_host, bytes) sequence."""
 
-    def __init__(
-        self, pipeline: OdometryPipeline, left_node: int, right_node: int, publish_batch_s: float = 0.0
-    ) -> None: ...
+    def __new__(cls, pipeline: OdometryPipeline, left_node: int, right_node: int, publish_batch_s: float = 0.0
+    ) -> Self: ...
     def feed(
         self, t_host: float, data: bytes | bytearray
-    ) -> tuple[list[SpeedRow], list[SpeedRow], list[OdometryRow], list[dict[str, Any]] | None] | None:
+    ) -> tuple[list[_SpeedRow], list[_SpeedRow], list[_OdometryRow], list[dict[str, Any]] | None] | None:
         """One chunk that arrived at ``t_host``. None when it completed nothing and revealed no gap or reset; else
         (left speed rows, right speed rows, odometry rows, events): speed rows (t, omega_rad_s, bias_rad_s,
         speed_m_s, lost_packets: lost since the previous row, on the first row of a chunk), odometry rows (t, x_m,
@@ -480,3 +525,145 @@ class WheelStream:
 
 STREAM_CONSTANTS: dict[str, float | int]
 """MAX_GAPS_REPORTED, MAX_HELD_SAMPLES, WAKE_MARGIN_S, HOLD_LAG_S (crates/speedcore/src/stream.rs)."""
+
+# ------------------------------------------------------------------------------------------- in-plane yaw rate
+# crates/speedcore/src/inplane.rs, docs/inplane.md (eqs. I1-I15): the vehicle yaw rate from one wheel gyro's two
+# in-plane axes, the accelerometer telling where up is.
+
+@final
+class InPlaneYaw:
+    """Streaming per-wheel vehicle yaw rate from the rim (or hub) gyro's in-plane axes (docs/inplane.md).
+
+    Tracks the up direction in the sensor's wheel plane (phase-locked Kalman filter on the integrated axle rate,
+    corrected by the accelerometer, eqs. I7-I9), removes an off-centre mount's centripetal and tangential terms
+    (mount offset estimated online, eq. I10), the in-plane gyro bias (standstill and rolling) and a tilted
+    sensor's axle-rate leak (eq. I12), and projects the in-plane rate on up (eq. I11). State is carried sample by
+    sample: any chunking of the input gives bit-identical outputs.
+
+    ``axle_axis`` is one of +x -x +y -y +z -z (forward rolling positive, as in vehicle.toml). ``rolling_radius_m``
+    only scales the wheel centre's longitudinal acceleration (eq. I3); a few per cent off does not matter.
+    A sample with any gyro axis at or beyond ``gyro_full_scale_rad_s`` is saturated: NaN yaw rate, infinite
+    variance, counted. ``gyro_noise_rad_s`` is the white noise of one in-plane axis per sample (the noise
+    estimate's floor); ``accel_noise_m_s2`` the initial in-plane accelerometer residual (adapted online);
+    ``calibration_time_s`` the memory of the bias, leak and mount least squares; a standstill is a trailing
+    ``standstill_window_s`` window with every gyro axis' standard deviation below ``standstill_threshold_rad_s``
+    (or flagged by the caller); below ``min_rolling_rate_rad_s`` a rolling sample does not update the gyro least
+    squares; a sample interval above ``max_gap_s`` drops the phase lock.
+    """
+
+    def __new__(
+        cls,
+        axle_axis: str,
+        rolling_radius_m: float = 0.30,
+        gyro_full_scale_rad_s: float = 34.906585039886586,
+        gyro_noise_rad_s: float = 0.01,
+        accel_noise_m_s2: float = 0.5,
+        calibration_time_s: float = 60.0,
+        standstill_window_s: float = 0.5,
+        standstill_threshold_rad_s: float = 0.04,
+        min_rolling_rate_rad_s: float = 0.5,
+        max_gap_s: float = 0.5,
+    ) -> Self: ...
+    def process(
+        self,
+        t_s: npt.ArrayLike,
+        gyro_rad_s: npt.ArrayLike,
+        accel_m_s2: npt.ArrayLike,
+        standstill: npt.ArrayLike | None = None,
+    ) -> tuple[_F64, _F64]:
+        """A chunk of one wheel's samples: times (N,) s, gyro (N, 3) rad/s, accelerometer (N, 3) m/s^2 (NaN rows
+        allowed: the phase then runs on the axle rate only), optional standstill flags (N,) bool overriding the
+        detection. Returns (yaw_rate_rad_s, variance_rad2_s2), (N,) each: the vehicle yaw rate about world up (ENU,
+        counter-clockwise positive) and its variance (gyro noise + calibration + up-direction uncertainty, eq. I13;
+        large before the first standstill and before the wheel has rolled). NaN / inf for saturated samples and
+        for invalid ones (non-finite time or gyro, time not increasing). The GIL is released from 4096 samples."""
+    def process_full(
+        self,
+        t_s: npt.ArrayLike,
+        gyro_rad_s: npt.ArrayLike,
+        accel_m_s2: npt.ArrayLike,
+        standstill: npt.ArrayLike | None = None,
+    ) -> tuple[_F64, _F64, _F64]:
+        """As ``process``, plus the corrected axle rate (axle_rate - axle_bias_rad_s) / cos(tilt) (eq. I15),
+        rad/s."""
+    def seed_from(self, other: InPlaneYaw) -> None:
+        """Copies the calibration ``other`` has learnt (bias, leak, mount, accelerometer bias, axle bias, rate scale,
+        noise levels); phase and time are kept. For a second offline pass or a sensor's next drive."""
+    def reset(self) -> None:
+        """Forgets everything (as new)."""
+    @property
+    def axle_axis(self) -> str: ...
+    @property
+    def gyro_bias_rad_s(self) -> _F64:
+        """In-plane gyro bias, sensor frame (3,), axle component 0."""
+    @property
+    def leak(self) -> _F64:
+        """Axle-rate leak into the in-plane axes per rad/s of axle rate, sensor frame (3,): tan(tilt) times the
+        in-plane direction of the true axle (eq. I5)."""
+    @property
+    def tilt_rad(self) -> float:
+        """Tilt of the sensor's axle axis from the true axle, rad."""
+    @property
+    def axle_scale(self) -> float:
+        """cos(tilt): the sensor's axle axis reads the wheel rate times this; divide speeds by it (eq. I15)."""
+    @property
+    def axle_bias_rad_s(self) -> float:
+        """Standstill mean of the signed axle component, rad/s."""
+    @property
+    def mount_offset_m(self) -> _F64:
+        """The sensor's offset from the axle, sensor frame (3,), m (eq. I4)."""
+    @property
+    def mount_radius_m(self) -> float:
+        """The sensor's distance from the axle, m."""
+    @property
+    def accel_bias_m_s2(self) -> _F64:
+        """In-plane accelerometer bias, sensor frame (3,), m/s^2."""
+    @property
+    def phase_rad(self) -> float:
+        """Angle of up in the sensor's in-plane basis, rad (eq. I7)."""
+    @property
+    def phase_variance_rad2(self) -> float: ...
+    @property
+    def rate_scale_error(self) -> float:
+        """kappa of eq. I7: the wheel turns relative to gravity 1 + kappa times what the bias-corrected axle gyro
+        says (tilt plus gyro scale error)."""
+    @property
+    def noise_rad_s(self) -> float:
+        """Estimated noise of one in-plane gyro axis while rolling (vibration included), rad/s (eq. I13)."""
+    @property
+    def accel_noise_m_s2(self) -> float:
+        """Estimated in-plane accelerometer residual, m/s^2 (eq. I9)."""
+    @property
+    def locked(self) -> bool:
+        """An accelerometer sample has set the phase since the start or the last lost lock."""
+    @property
+    def samples(self) -> int:
+        """Samples fed (invalid and saturated included)."""
+    @property
+    def saturated_count(self) -> int: ...
+    @property
+    def invalid_count(self) -> int: ...
+    @property
+    def standstill_samples(self) -> int: ...
+    @property
+    def relocks(self) -> int:
+        """Times the phase lock was lost (gap longer than max_gap_s, saturated axle rate)."""
+
+def inplane_yaw_offline(
+    t_s: npt.ArrayLike,
+    gyro_rad_s: npt.ArrayLike,
+    accel_m_s2: npt.ArrayLike,
+    axle_axis: str,
+    rolling_radius_m: float = 0.30,
+    gyro_full_scale_rad_s: float = 34.906585039886586,
+    gyro_noise_rad_s: float = 0.01,
+    accel_noise_m_s2: float = 0.5,
+    calibration_time_s: float = 60.0,
+    standstill_window_s: float = 0.5,
+    standstill_threshold_rad_s: float = 0.04,
+    min_rolling_rate_rad_s: float = 0.5,
+    max_gap_s: float = 0.5,
+) -> tuple[_F64, _F64, InPlaneYaw]:
+    """Offline: two passes of InPlaneYaw over one wheel's drive, the second seeded with the first's calibration
+    (so the start, before the wheel has rolled, has the tilt leak and mount offset too). Returns
+    (yaw_rate_rad_s, variance_rad2_s2, the second pass' estimator)."""

@@ -16,60 +16,65 @@ import json
 import logging
 import threading
 import time
+from collections.abc import Sequence
 from typing import Any
 
 import zenoh
 
 from .config import ZenohConfig
-from .diagnostics import dumps_payload
+from .messages import ALIVE_KEY, STATE_KEY, TELEMETRY_KEYS, dumps_payload
 
 log = logging.getLogger("inertial_gateway.zenoh")
 
-TELEMETRY_KEYS = (
-    "wheels/left/speed",
-    "wheels/right/speed",
-    "odometry",
-    "pose",
-    "gps",
-    "heading",
-    "diagnostics",
-)
-ALIVE_KEY = "alive"
-STATE_KEY = "state"
 
 _DEFAULTS = ZenohConfig()
 
 
+def zenoh_config(
+    *,
+    mode: str | None = None,
+    listen: Sequence[str] | None = None,
+    connect: Sequence[str] | None = None,
+    multicast_scouting: bool | None = None,
+    drop_wait_us: int | None = None,
+    config_file: str | None = None,
+) -> zenoh.Config:
+    """The one builder of `zenoh.Config`s (the daemon's, a client's): ``config_file`` (Zenoh JSON5) or the defaults
+    as the base, then each setting that is not None inserted over it."""
+    conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    if mode is not None:
+        conf.insert_json5("mode", json.dumps(mode))
+    if listen is not None:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if connect is not None:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if multicast_scouting is not None:
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast_scouting))
+    if drop_wait_us is not None:
+        conf.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop", str(drop_wait_us))
+    return conf
+
+
 def build_zenoh_config(zc: ZenohConfig) -> zenoh.Config:
-    """A `zenoh.Config` from the ``[zenoh]`` section.
+    """The daemon's `zenoh.Config` from the ``[zenoh]`` section.
 
     Without ``config_file`` every key is applied. With a Zenoh JSON5 ``config_file``, the file is the base and the
     gateway keys override it only where they differ from their defaults (so a file that sets its own listen
-    endpoints is not overridden by the default ``tcp/0.0.0.0:7447``).
+    endpoints is not overridden by the default ``tcp/0.0.0.0:7447``). A client does not listen: listen endpoints
+    go to a client only when given explicitly.
     """
-    if zc.config_file:
-        conf = zenoh.Config.from_file(zc.config_file)
 
-        def wanted(name: str) -> bool:
-            return bool(getattr(zc, name) != getattr(_DEFAULTS, name))
-    else:
-        conf = zenoh.Config()
+    def wanted(name: str) -> bool:
+        return not zc.config_file or bool(getattr(zc, name) != getattr(_DEFAULTS, name))
 
-        def wanted(name: str) -> bool:
-            return True
-
-    if wanted("mode"):
-        conf.insert_json5("mode", json.dumps(zc.mode))
-    # a client does not listen; only pass listen endpoints to a client when given explicitly
-    if wanted("listen") and (zc.mode != "client" or zc.listen != _DEFAULTS.listen):
-        conf.insert_json5("listen/endpoints", json.dumps(list(zc.listen)))
-    if wanted("connect"):
-        conf.insert_json5("connect/endpoints", json.dumps(list(zc.connect)))
-    if wanted("multicast_scouting"):
-        conf.insert_json5("scouting/multicast/enabled", json.dumps(zc.multicast_scouting))
-    if wanted("drop_wait_us"):
-        conf.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop", str(zc.drop_wait_us))
-    return conf
+    return zenoh_config(
+        mode=zc.mode if wanted("mode") else None,
+        listen=zc.listen if wanted("listen") and (zc.mode != "client" or zc.listen != _DEFAULTS.listen) else None,
+        connect=zc.connect if wanted("connect") else None,
+        multicast_scouting=zc.multicast_scouting if wanted("multicast_scouting") else None,
+        drop_wait_us=zc.drop_wait_us if wanted("drop_wait_us") else None,
+        config_file=zc.config_file,
+    )
 
 
 class ZenohOutput:

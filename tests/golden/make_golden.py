@@ -35,7 +35,7 @@ WALL_CLOCK = (("timings",), ("fusion", "update_ms"), ("fusion", "init_update_ms"
 
 def cli(*args: str) -> None:
     """Runs ``inertial-gateway ARGS`` in a fresh interpreter (as a user does); fails on a non-zero exit."""
-    subprocess.run([sys.executable, "-m", "inertial_gateway.cli", *args], check=True, capture_output=True)
+    subprocess.run([sys.executable, "-m", "inertial_gateway", *args], check=True, capture_output=True)
 
 
 def drive_dir(name: str, work: Path) -> Path:
@@ -72,7 +72,7 @@ def process(drive: Path, out: Path) -> None:
 
 
 def main() -> int:
-    for name in CASES:
+    for name, sim_args in CASES.items():
         with tempfile.TemporaryDirectory() as tmp:
             work = Path(tmp)
             drive = drive_dir(name, work)
@@ -83,7 +83,7 @@ def main() -> int:
             for f in OUTPUTS:
                 (dest / f"{f}.gz").write_bytes(gzip.compress((out / f).read_bytes(), mtime=0))
             (dest / "report.json").write_text(json.dumps(stable_report(out / "report.json", drive), indent=1) + "\n")
-            if CASES[name] is not None:
+            if sim_args is not None:
                 (dest / "drive.sha256.json").write_text(json.dumps(sha256_files(drive), indent=1) + "\n")
         print(f"wrote {dest}")
     return 0

@@ -377,7 +377,7 @@ FEED = Path(__file__).resolve().parent / "test_daemon_feed.py"
 def test_record_killed_then_replay_check_and_export(tmp_path: Path) -> None:
     """`record` runs the real daemon on ptys fed by a writer process; after SIGKILL the truncated recording replays
     bit for bit (`replay --check`) and exports to a drive the drive reader accepts."""
-    from inertial_gateway.drive import read_drive
+    from inertial_gateway.interchange import read_drive
 
     port = free_port()
     wheels, gps = tmp_path / "ttyW", tmp_path / "ttyG"

@@ -50,7 +50,7 @@ def test_bad_config_fails_at_start_naming_key_and_file(tmp_path: Path, snippet: 
     bad = tmp_path / "gateway.toml"
     bad.write_text(snippet)
     for argv in (
-        ["-m", "inertial_gateway.daemon", "--config", str(bad)],
+        ["-m", "inertial_gateway", "run", "--config", str(bad)],
         ["-m", "inertial_gateway.cli", "run", "--config", str(bad)],
         ["-m", "inertial_gateway.cli", "check-config", "--config", str(bad)],
     ):

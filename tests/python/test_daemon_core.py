@@ -12,7 +12,7 @@ import pytest
 from test_daemon_feed import LAT0, LON0, ODR_HZ, RADIUS_M, _dm, distance_m, nmea, speed_m_s
 
 from inertial_gateway.config import parse_gateway
-from inertial_gateway.daemon import GatewayCore
+from inertial_gateway.core import GatewayCore
 from inertial_gateway.speedcore import FrameEncoder
 from inertial_gateway.timesync import ClockFit
 

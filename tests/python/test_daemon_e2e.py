@@ -171,7 +171,7 @@ def test_daemon_end_to_end(tmp_path: Path) -> None:
         started.append(feeder)
         assert feeder.readline()["ready"]
         daemon = Proc(
-            [sys.executable, "-m", "inertial_gateway.daemon", "--config", str(cfg), "--log-format", "json"],
+            [sys.executable, "-m", "inertial_gateway", "run", "--config", str(cfg), "--log-format", "json"],
             tmp_path / "daemon.err",
             env=env,
         )
@@ -388,7 +388,7 @@ enabled = false
         started.append(sub)
         assert sub.readline()["ready"]
         daemon = Proc(
-            [sys.executable, "-m", "inertial_gateway.daemon", "--config", str(cfg)], tmp_path / "d.err", env=daemon_env
+            [sys.executable, "-m", "inertial_gateway", "run", "--config", str(cfg)], tmp_path / "d.err", env=daemon_env
         )
         started.append(daemon)
         notify.wait("READY=1", 30.0)
@@ -414,7 +414,7 @@ enabled = false
         # SIGINT: flush, close, exit 0, and tell systemd
         notify.seen.clear()
         daemon2 = Proc(
-            [sys.executable, "-m", "inertial_gateway.daemon", "--config", str(cfg)], tmp_path / "d2.err", env=daemon_env
+            [sys.executable, "-m", "inertial_gateway", "run", "--config", str(cfg)], tmp_path / "d2.err", env=daemon_env
         )
         started.append(daemon2)
         notify.wait("READY=1", 30.0)

@@ -2,13 +2,13 @@
 
 Acceptance (issue #4): long drives from `inertial_gateway.sim` (car x5 and the Husky loop x8, 22-23 min, seeds
 1-2; long against the GPS wander's 60 s correlation time, see `SIM_SCENARIOS`), gyro samples through the real
-`pipeline.OdometryPipeline`, fused online (fixed-lag smoother) and in paper mode (batch graph), scored against the
+`pipeline.OdometryEstimator`, fused online (fixed-lag smoother) and in paper mode (batch graph), scored against the
 simulator's truth; calibration on the car drive x8 with a 1 % wrong left radius. These use the fusion profile
 for a calibrated vehicle on long drives (`LONG_DRIVE`); the defaults (paper noise, white GPS) are checked for the
 batch/online agreement on one of them and on the real drive. Slow (about 3 minutes).
 
 The other tests use a self-contained hand-made drive (`make_drive`): unicycle truth at 100 Hz, wheel distances
-with noise and a configurable radius error, dead reckoning by eq. 16 (truth generation only; fusion.py uses the DR
+with noise and a configurable radius error, dead reckoning by eq. 16 (truth generation only; the fusion uses the DR
 poses it is given), GPS at 5 Hz with white noise, Gauss-Markov wander and 1 % multipath outliers of 40 m, a
 compass with a large offset, slow wander and white noise; it turns through the +-pi wrap.
 """
@@ -26,20 +26,13 @@ import gtsam
 import numpy as np
 import pytest
 
-from inertial_gateway import sim
 from inertial_gateway.config import ConfigError, FilterConfig, FusionConfig, parse_gateway
-from inertial_gateway.fusion import (
-    OnlineFusion,
-    _align_2d,
-    _merged_gps_factor,
-    _merged_heading_factor,
-    calibrate,
-    fuse_batch,
-    fuse_online,
-    reintegrate,
-)
+from inertial_gateway.fusion import OnlineFusion, calibrate, factors, fuse_batch, fuse_online, reintegrate
+from inertial_gateway.fusion.track import align_2d
 from inertial_gateway.gnss import UtmProjector
-from inertial_gateway.pipeline import OdometryBatch, OdometryPipeline
+from inertial_gateway.interchange import GpsData, HeadingData
+from inertial_gateway.pipeline import OdometryBatch, OdometryEstimator
+from inertial_gateway.sim import model as sim
 
 ORIGIN = np.array([500_000.0, 4_100_000.0])  # a UTM-like origin (conditioning is fusion's job)
 TRACK_M = 1.45
@@ -139,6 +132,18 @@ def make_drive(seed: int, duration_s: float = 300.0, *, still_s: float = 10.0, r
     return Drive(t, truth_xy, yaw, odom, gps_t, gps, hdop, fix, outlier & ~nofix, t[hi], head, off)
 
 
+def gps_data(t: np.ndarray, east: np.ndarray, north: np.ndarray, hdop: np.ndarray, fix: np.ndarray) -> GpsData:
+    """Fixes in UTM metres as the fusion takes them (no latitude / longitude: the fusion reads east_m, north_m)."""
+    nan = np.full(len(t), np.nan)
+    return GpsData(t, nan, nan, nan, np.asarray(fix), hdop, east_m=east, north_m=north)
+
+
+def inputs(drive: Drive) -> tuple[GpsData, HeadingData]:
+    """The hand-made drive's fixes and compass as `GpsData` and `HeadingData`."""
+    return (gps_data(drive.gps_t, drive.gps_en[:, 0], drive.gps_en[:, 1], drive.gps_hdop, drive.gps_fix),
+            HeadingData(drive.heading_t, drive.heading_yaw))
+
+
 def truth_at(drive: Drive, t: np.ndarray) -> np.ndarray:
     return np.stack([np.interp(t, drive.truth_t, drive.truth_xy[:, i]) for i in range(2)], 1)
 
@@ -154,8 +159,7 @@ def raw_gps_rmse(drive: Drive) -> float:
 
 
 def run(drive: Drive, cfg: FusionConfig, fn=fuse_online, track_m: float = TRACK_M):
-    return fn(drive.odom, drive.gps_t, drive.gps_en[:, 0], drive.gps_en[:, 1], drive.gps_hdop, drive.heading_t,
-              drive.heading_yaw, cfg, track_m, gps_fix=drive.gps_fix)
+    return fn(drive.odom, *inputs(drive), cfg, track_m)
 
 
 @pytest.fixture(scope="module")
@@ -170,8 +174,8 @@ def online(drive: Drive):
 
 # ================================================================================ acceptance on simulator drives
 #
-# Issue #4: seeded drives from the product simulator (sim.py), processed by the real pipeline
-# (pipeline.OdometryPipeline, anchored like process.py: first fix, first compass heading), fused in both modes,
+# Issue #4: seeded drives from the product simulator (inertial_gateway.sim), processed by the real pipeline
+# (pipeline.OdometryEstimator, anchored like processing.py: first fix, first compass heading), fused in both modes,
 # scored against the simulator's truth.
 
 # Drives long compared with the GPS wander's correlation time (60 s): the targets are properties of such drives
@@ -190,7 +194,7 @@ SIM_RATE_HZ = 208.0  # gyro ODR: fast to simulate; the pipeline's odometry is th
 
 
 def sim_scenario(name: str) -> sim.Scenario:
-    """The long acceptance drive: `sim.scaled` and/or the segments repeated (sim.py's models unchanged)."""
+    """The long acceptance drive: `sim.scaled` and/or the segments repeated (the simulator's models unchanged)."""
     base, scale, loops = SIM_SCENARIOS[name]
     sc = sim.get_scenario(base)
     if loops > 1:
@@ -200,7 +204,7 @@ def sim_scenario(name: str) -> sim.Scenario:
 
 @dataclass
 class SimCase:
-    drive: sim.Drive
+    drive: sim.SimulatedDrive
     odom: OdometryBatch
     gps_t: np.ndarray
     gps_e: np.ndarray  # UTM, NaN without a fix
@@ -214,13 +218,19 @@ class SimCase:
         tr = self.drive.truth_at(t)
         return np.hypot(x - tr["x"], y - tr["y"])
 
-    def args(self) -> tuple:
-        d = self.drive
-        return (self.odom, self.gps_t, self.gps_e, self.gps_n, d.gps_hdop, d.heading_t, d.heading_yaw_enu)
+    def args(self) -> tuple[OdometryBatch, GpsData, HeadingData]:
+        return sim_args(self.drive, self.odom, self.gps_e, self.gps_n)
 
 
 def _rms(e: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.asarray(e) ** 2)))
+
+
+def sim_args(d: sim.SimulatedDrive, odom: OdometryBatch, e: np.ndarray,
+             n: np.ndarray) -> tuple[OdometryBatch, GpsData, HeadingData]:
+    """The fusion's inputs of a simulated drive: odometry, every GPS epoch in UTM (NaN without a fix), compass."""
+    gps = GpsData(d.gps_t, d.gps_lat, d.gps_lon, d.gps_alt, d.gps_fix, d.gps_hdop, east_m=e, north_m=n)
+    return odom, gps, HeadingData(d.heading_t, d.heading_yaw_enu)
 
 
 def sim_inputs(name: str, seed: int, radius_err_left: float = 0.0):
@@ -234,14 +244,14 @@ def sim_inputs(name: str, seed: int, radius_err_left: float = 0.0):
     if radius_err_left:
         veh = dataclasses.replace(veh, left=dataclasses.replace(veh.left, radius_m=veh.left.radius_m
                                                                  * (1 + radius_err_left)))
-    pipe = OdometryPipeline(veh, FilterConfig(), SIM_RATE_HZ)
+    pipe = OdometryEstimator(veh, FilterConfig(), SIM_RATE_HZ)
     first = int(np.flatnonzero(ok)[0])
     pipe.set_origin(float(e[first]), float(n[first]), float(d.heading_yaw_enu[0]))
     odom = pipe.run(d.imu.t, d.imu.wheel, d.imu.gyro_rad_s).odom
     return d, odom, e, n
 
 
-def _oracle_rmse(d: sim.Drive, e: np.ndarray, n: np.ndarray) -> float:
+def _oracle_rmse(d: sim.SimulatedDrive, e: np.ndarray, n: np.ndarray) -> float:
     """RMSE of the truth trajectory rigidly moved (rotation + translation, robust fit) onto the fixes: the error
     left with perfect odometry, i.e. the part of the GPS error no fusion with relative odometry can remove (the
     mean of the slow wander over the drive, plus the rotation it implies)."""
@@ -250,7 +260,7 @@ def _oracle_rmse(d: sim.Drive, e: np.ndarray, n: np.ndarray) -> float:
     p = np.stack((tr["x"], tr["y"]), 1)
     g = np.stack((e[ok], n[ok]), 1)
     c = p.mean(0)
-    th, t, *_ = _align_2d(p - c, g - c)
+    th, t, *_ = align_2d(p - c, g - c)
     rot = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
     return _rms(np.linalg.norm((p - c) @ rot.T + t + c - p, axis=1))
 
@@ -270,8 +280,8 @@ def _sim_case(name: str, seed: int) -> SimCase:
     raw = _rms(np.hypot(e[ok] - tr["x"], n[ok] - tr["y"]))
     case = SimCase(d, odom, d.gps_t, e, n, raw, _oracle_rmse(d, e, n), {}, {})
     tw = d.vehicle.track_width_m
-    case.online = fuse_online(*case.args(), FusionConfig(**LONG_DRIVE), tw, gps_fix=d.gps_fix)
-    case.paper = fuse_batch(*case.args(), FusionConfig(mode="paper", **LONG_DRIVE), tw, gps_fix=d.gps_fix)
+    case.online = fuse_online(*case.args(), FusionConfig(**LONG_DRIVE), tw)
+    case.paper = fuse_batch(*case.args(), FusionConfig(mode="paper", **LONG_DRIVE), tw)
     on = case.online
     ratios = {k: _rms(case.err(*v)) / raw for k, v in {
         "online": (on["t"], on["x_m"], on["y_m"]),
@@ -371,8 +381,7 @@ def test_sim_batch_online_difference_is_the_smoothers_horizon() -> None:
     batch, 0.46 -> 0.42 x raw; the sweep 30 / 60 / 120 / 300 s / whole drive on four drives is in the README,
     with the update time it costs)."""
     c = _sim_case("car", 1)
-    on120 = fuse_online(*c.args(), FusionConfig(**LONG_DRIVE, lag_s=120.0), c.drive.vehicle.track_width_m,
-                        gps_fix=c.drive.gps_fix)
+    on120 = fuse_online(*c.args(), FusionConfig(**LONG_DRIVE, lag_s=120.0), c.drive.vehicle.track_width_m)
     d30, e30, _ = _batch_online_diff(c, c.paper, c.online)
     d120, e120, _ = _batch_online_diff(c, c.paper, on120)
     assert _rms(d120) <= 0.8 * _rms(d30), (_rms(d120), _rms(d30))
@@ -398,8 +407,8 @@ def test_sim_batch_and_online_agree_with_the_default_noise() -> None:
     drive: each batch solve of a 22-min drive costs ~20 s."""
     c = _sim_case("car", 1)
     tw = c.drive.vehicle.track_width_m
-    on = fuse_online(*c.args(), FusionConfig(), tw, gps_fix=c.drive.gps_fix)
-    pa = fuse_batch(*c.args(), FusionConfig(mode="paper"), tw, gps_fix=c.drive.gps_fix)
+    on = fuse_online(*c.args(), FusionConfig(), tw)
+    pa = fuse_batch(*c.args(), FusionConfig(mode="paper"), tw)
     d, e_on, e_pa = _batch_online_diff(c, pa, on)
     assert _rms(d) <= 0.5, (_rms(d), e_on, e_pa)
     assert e_on < c.raw_rmse and e_pa < c.raw_rmse
@@ -444,8 +453,7 @@ def test_sim_calibration_with_a_one_percent_wrong_radius(drive: tuple[str, int])
     name, seed = drive
     d, odom, e, n = sim_inputs(name, seed, radius_err_left=0.01)
     tw = d.vehicle.track_width_m
-    cal = calibrate(odom, d.gps_t, e, n, d.gps_hdop, d.heading_t, d.heading_yaw_enu, tw,
-                    FusionConfig(calibrate=True, **LONG_DRIVE), gps_fix=d.gps_fix)
+    cal = calibrate(*sim_args(d, odom, e, n), tw, FusionConfig(calibrate=True, **LONG_DRIVE))
     kl, kr = cal["radius_scale_left"] * 1.01, cal["radius_scale_right"]  # 1.0 = the true radius
     print(f"\n{name}-{seed}: left {100 * (kl - 1):+.3f} %, right {100 * (kr - 1):+.3f} %, track "
           f"{cal['track_width_m'] - tw:+.4f} m, sigma {100 * cal['sigma_radius_scale_left']:.3f} %")
@@ -469,8 +477,7 @@ def test_calibration_recovers_a_one_percent_radius_error_hand_made_drive() -> No
     # 600 s, 3-4 km: with 1 m of GPS wander the drive's length bounds what any estimator can do (seeds 1-10:
     # worst 0.18 %, rms 0.10 %)
     drv = make_drive(seed=2, duration_s=600.0, radius_err_left=0.01)
-    cal = calibrate(drv.odom, drv.gps_t, drv.gps_en[:, 0], drv.gps_en[:, 1], drv.gps_hdop, drv.heading_t,
-                    drv.heading_yaw, TRACK_M, FusionConfig(calibrate=True), gps_fix=drv.gps_fix)
+    cal = calibrate(drv.odom, *inputs(drv), TRACK_M, FusionConfig(calibrate=True))
     # measured distances were 1 % long on the left: the true scale is 1/1.01
     assert abs(cal["radius_scale_left"] - 1 / 1.01) < 0.002, cal
     assert abs(cal["radius_scale_right"] - 1.0) < 0.002, cal
@@ -479,8 +486,7 @@ def test_calibration_recovers_a_one_percent_radius_error_hand_made_drive() -> No
     assert cal["sigma_radius_scale_left"] < 0.003
     # applied: dead reckoning re-integrated from the wheel distances with the calibration, then fused
     odom = reintegrate(drv.odom, cal)
-    calibrated = fuse_online(odom, drv.gps_t, drv.gps_en[:, 0], drv.gps_en[:, 1], drv.gps_hdop, drv.heading_t,
-                             drv.heading_yaw, FusionConfig(), cal["track_width_m"], gps_fix=drv.gps_fix)
+    calibrated = fuse_online(odom, *inputs(drv), FusionConfig(), cal["track_width_m"])
     e = errors(drv, calibrated["t"], calibrated["x_m"], calibrated["y_m"])
     assert float(np.sqrt(np.mean(e**2))) < 0.4 * raw_gps_rmse(drv)
     # uncalibrated, the 1 % difference between the wheels turns dead reckoning by 0.4 deg per metre: the fusion
@@ -503,7 +509,7 @@ def test_merged_gps_and_compass_factors_are_the_linear_measurements() -> None:
     values.insert(X(0), v)
     st = SimpleNamespace(gps=np.array([11.0, -3.0]), gps_sigma=5.0)
     white = math.sqrt(5.0**2 - cfg.gps_wander_m**2)
-    gps = _merged_gps_factor(cfg, X(0), st)
+    gps = factors.merged_gps_factor(cfg, X(0), st)
     expect = np.array([10.0 + 0.5 - 11.0, -4.0 - 0.25 + 3.0]) / white
     assert gps.error(values) == pytest.approx(0.5 * float(expect @ expect), rel=1e-12)
     jac = gps.linearize(values).jacobian()[0]
@@ -512,8 +518,95 @@ def test_merged_gps_and_compass_factors_are_the_linear_measurements() -> None:
     sigma = math.radians(cfg.heading_sigma_deg)
     # compass -pi + 0.01 (wrapped) against theta + b = pi - 0.01: 0.02 rad apart, not 2 pi - 0.02
     for z in (-math.pi + 0.01, math.pi + 0.01, -3 * math.pi + 0.01):
-        head = _merged_heading_factor(cfg, X(0), z, v[2] + v[7])
+        head = factors.merged_heading_factor(cfg, X(0), z, v[2] + v[7])
         assert head.error(values) == pytest.approx(0.5 * (0.02 / sigma) ** 2, rel=1e-6), z
+
+
+def _numerical_jacobians(error, values: gtsam.Values, keys: list[int], dims: list[int],
+                         eps: float = 1e-6) -> list[np.ndarray]:
+    """Central differences of ``error(values)`` in the local coordinates (retract) of each key (of dimension
+    ``dims``)."""
+    out = []
+    for k, dim in zip(keys, dims, strict=True):
+        cols = []
+        for j in range(dim):
+            plus, minus = gtsam.VectorValues(), gtsam.VectorValues()
+            for kk, dd in zip(keys, dims, strict=True):
+                d = np.zeros(dd)
+                if kk == k:
+                    d[j] = eps
+                plus.insert(kk, d)
+                minus.insert(kk, -d)
+            cols.append((error(values.retract(plus)) - error(values.retract(minus))) / (2 * eps))
+        out.append(np.stack(cols, 1))
+    return out
+
+
+def _unwhitened(fn, measurement, this: gtsam.CustomFactor, values: gtsam.Values) -> np.ndarray:
+    return fn(measurement, this, values, None)
+
+
+def test_factor_error_functions_and_their_jacobians() -> None:
+    """Each factor error (`error_*(measurement, this, values, jacobians)`) returns the residual its docstring
+    states, and its Jacobians are those of the residual (central differences in each variable's local
+    coordinates)."""
+    from gtsam.symbol_shorthand import B, C, G, X
+
+    def values_of(**kv: object) -> gtsam.Values:
+        v = gtsam.Values()
+        for k, x in kv.items():
+            v.insert({"x0": X(0), "x1": X(1), "g0": G(0), "g1": G(1), "b0": B(0), "c0": C(0)}[k], x)
+        return v
+
+    v8a = np.array([10.0, -4.0, 0.3, 0.5, -0.25, 1e-3, 2e-4, 0.1])
+    v8b = np.array([11.0, -3.6, 0.42, 0.45, -0.2, 1.1e-3, 1e-4, 0.12])
+    cases = [
+        (factors.error_gps_wander, np.array([1.5, 2.5]), [X(0), G(0)],
+         values_of(x0=gtsam.Pose2(1.0, 2.0, 0.7), g0=np.array([0.3, -0.2])),
+         lambda v: np.array([1.0 + 0.3 - 1.5, 2.0 - 0.2 - 2.5])),
+        (factors.error_gauss_markov, 0.9, [G(0), G(1)], values_of(g0=np.array([0.3, -0.2]), g1=np.array([0.1, 0.4])),
+         lambda v: np.array([0.1 - 0.9 * 0.3, 0.4 + 0.9 * 0.2])),
+        (factors.error_heading, 1.0 - 2 * math.pi, [X(0), B(0)],
+         values_of(x0=gtsam.Pose2(1.0, 2.0, 0.7), b0=gtsam.Rot2(0.4)), lambda v: np.array([0.7 + 0.4 - 1.0])),
+        (factors.error_merged_odometry, factors.MergedIncrement(gtsam.Pose2(1.0, 0.3, 0.1), 0.2, 1.05, 0.99),
+         [X(0), X(1)], values_of(x0=v8a, x1=v8b), None),
+        (factors.error_calibrated_odometry,
+         factors.CalibratedIncrement(gtsam.Pose2(1.0, 0.05, 0.02), np.array([[0.5, 0.5, 0.0], [0.0, 0.0, 0.1],
+                                                                      [-0.3, 0.3, -0.2]]), np.array([1.0, 1.0, 1.45])),
+         [X(0), X(1), C(0)], values_of(x0=gtsam.Pose2(1.0, 2.0, 0.7), x1=gtsam.Pose2(1.8, 2.7, 0.75),
+                                       c0=np.array([1.01, 0.99, 1.5])), None),
+    ]
+    for fn, measurement, keys, values, expected in cases:
+        this = gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(3), keys, functools.partial(fn, measurement))
+        jac: list = [None] * len(keys)
+        e = fn(measurement, this, values, jac)
+        assert np.allclose(e, fn(measurement, this, values, None), rtol=0, atol=1e-12), fn.__name__
+        if expected is not None:
+            assert np.allclose(e, expected(values), rtol=0, atol=1e-12), fn.__name__
+        numerical = _numerical_jacobians(functools.partial(_unwhitened, fn, measurement, this), values, keys,
+                                         [h.shape[1] for h in jac])
+        for h, n in zip(jac, numerical, strict=True):
+            assert np.allclose(h, n, rtol=0, atol=1e-6), (fn.__name__, h, n)
+    # the merged odometry's residual at a state pair that the increment explains exactly: zero
+    inc = gtsam.Pose2(1.0, 0.3, 0.1)
+    m = factors.MergedIncrement(inc, 0.2, 1.05, 0.99)
+    a = np.array([3.0, 1.0, 0.5, 0.2, 0.1, 0.0, 0.0, 0.3])
+    pb = gtsam.Pose2(3.0, 1.0, 0.5).compose(inc)
+    b = np.array([pb.x(), pb.y(), pb.theta(), 0.99 * 0.2, 0.99 * 0.1, 0.0, 0.0, 0.3])
+    this = gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(8), [X(0), X(1)],
+                              functools.partial(factors.error_merged_odometry, m))
+    assert np.allclose(factors.error_merged_odometry(m, this, values_of(x0=a, x1=b), None), 0.0, atol=1e-12)
+
+
+def test_the_fusion_needs_the_fixes_in_utm(drive: Drive) -> None:
+    """`GpsData` without ``east_m`` / ``north_m`` (only latitude and longitude): a ValueError, whatever the entry."""
+    gps, heading = inputs(drive)
+    bare = dataclasses.replace(gps, east_m=None, north_m=None)
+    for call in (lambda: fuse_online(drive.odom, bare, heading, FusionConfig(), TRACK_M),
+                 lambda: fuse_batch(drive.odom, bare, None, FusionConfig(mode="paper"), TRACK_M),
+                 lambda: calibrate(drive.odom, bare, heading, TRACK_M)):
+        with pytest.raises(ValueError, match="east_m"):
+            call()
 
 
 def test_chunking_does_not_change_the_result() -> None:
@@ -599,8 +692,7 @@ def test_dead_reckoning_reanchored_mid_stream(drive: Drive, online) -> None:
     px, py = jumped.x_m[i_jump], jumped.y_m[i_jump]
     dx, dy = jumped.x_m[i_jump:] - px, jumped.y_m[i_jump:] - py
     jumped.x_m[i_jump:], jumped.y_m[i_jump:] = px + c * dx - s * dy, py + s * dx + c * dy
-    out = fuse_online(jumped, drive.gps_t, drive.gps_en[:, 0], drive.gps_en[:, 1], drive.gps_hdop, drive.heading_t,
-                      drive.heading_yaw, FusionConfig(), TRACK_M, gps_fix=drive.gps_fix)
+    out = fuse_online(jumped, *inputs(drive), FusionConfig(), TRACK_M)
     assert out["diagnostics"]["odom_rebases"] == 1
     d = np.hypot(out["published_x_m"] - online["published_x_m"], out["published_y_m"] - online["published_y_m"])
     assert d.max() < 0.5
@@ -641,19 +733,16 @@ def test_bounded_window_over_a_long_drive() -> None:
 
 def test_real_drive_fused_beats_raw_gps(real_drive: Path) -> None:
     """The real WID drive (not made by us): compass 43 deg off course, radius 2.7 % off, 55 s parked first."""
-    from inertial_gateway.config import FilterConfig
-    from inertial_gateway.drive import read_drive
-    from inertial_gateway.gnss import UtmProjector
-    from inertial_gateway.pipeline import OdometryPipeline
+    from inertial_gateway.interchange import read_drive
 
     drv = read_drive(real_drive)
     gps, head, truth = drv.gps, drv.heading, drv.truth
     assert head is not None and truth is not None
     east, north = UtmProjector().to_utm(gps.lat_deg, gps.lon_deg)
-    pipe = OdometryPipeline(drv.vehicle, FilterConfig(), drv.imu.sample_rate_hz())
+    pipe = OdometryEstimator(drv.vehicle, FilterConfig(), drv.imu.sample_rate_hz())
     pipe.set_origin(float(east[0]), float(north[0]), float(head.yaw_enu[0]))
     odom = pipe.run(drv.imu.t, drv.imu.wheel, drv.imu.gyro_rad_s).odom
-    args = (odom, gps.t, east, north, gps.hdop, head.t, head.yaw_enu)
+    args = (odom, dataclasses.replace(gps, east_m=east, north_m=north), head)
 
     def rmse(t: np.ndarray, x: np.ndarray, y: np.ndarray) -> float:
         e = np.hypot(x - np.interp(t, truth.t, truth.x_m), y - np.interp(t, truth.t, truth.y_m))
@@ -662,8 +751,8 @@ def test_real_drive_fused_beats_raw_gps(real_drive: Path) -> None:
     raw = rmse(gps.t, east, north)
     # a 2-minute drive (1 minute moving) with the radius 2.7 % off, uncalibrated: the defaults (the long-drive
     # profile gives 0.48 / 0.37 / 0.46 x raw real time / smoothed / paper here)
-    online = fuse_online(*args, FusionConfig(), drv.vehicle.track_width_m, gps_fix=gps.fix)
-    paper = fuse_batch(*args, FusionConfig(mode="paper"), drv.vehicle.track_width_m, gps_fix=gps.fix)
+    online = fuse_online(*args, FusionConfig(), drv.vehicle.track_width_m)
+    paper = fuse_batch(*args, FusionConfig(mode="paper"), drv.vehicle.track_width_m)
     # measured 0.53 / 0.41 / 0.40 x raw real time / smoothed / paper
     assert rmse(online["published_t"], online["published_x_m"], online["published_y_m"]) < 0.6 * raw
     assert rmse(online["t"], online["x_m"], online["y_m"]) < 0.46 * raw
@@ -681,7 +770,7 @@ def test_memory_bounded_without_fixes() -> None:
         f.add_odometry(SimpleNamespace(**{n: getattr(od, n)[i:i + 10] for n in vars(od)}))
     for t, y in zip(drv.heading_t, drv.heading_yaw, strict=True):
         f.add_heading(float(t), float(y))
-    assert len(f._odom) < 200 * 10 + 5.0 * 100 + 100
+    assert len(f.track) < 200 * 10 + 5.0 * 100 + 100
     assert len(f._heading_t) < 20001
     assert f.pose_at(float(od.t[-1])) is None  # nothing to say without a fix
     p = f.add_gps(float(drv.gps_t[-1]), *drv.gps_en[-1], 1.2, 1)

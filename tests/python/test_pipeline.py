@@ -13,17 +13,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from inertial_gateway import sim
 from inertial_gateway.config import FilterConfig, VehicleConfig, WheelConfig
-from inertial_gateway.drive import read_imu
+from inertial_gateway.interchange import read_imu
 from inertial_gateway.pipeline import (
     GAP_BRIDGE_S,
     SILENT_WHEEL_S,
+    OdometryEstimator,
     OdometryOutput,
-    OdometryPipeline,
     SpeedBatch,
-    WheelPipeline,
+    WheelEstimator,
 )
+from inertial_gateway.sim import model as sim
 
 RADIUS_M = 0.1651
 
@@ -75,7 +75,7 @@ def _assert_outputs_equal(a: OdometryOutput, b: OdometryOutput) -> None:
         assert x.shape == y.shape and np.array_equal(x, y), f.name
 
 
-def _feed_chunks(pipe: OdometryPipeline, t: np.ndarray, w: np.ndarray, g: np.ndarray, sizes: list[int]) -> OdometryOutput:
+def _feed_chunks(pipe: OdometryEstimator, t: np.ndarray, w: np.ndarray, g: np.ndarray, sizes: list[int]) -> OdometryOutput:
     outs, i = [], 0
     for s in sizes:
         outs.append(pipe.feed(t[i : i + s], w[i : i + s], g[i : i + s]))
@@ -95,12 +95,12 @@ def test_one_feed_and_random_chunks_give_identical_arrays_real_drive(real_drive:
     vehicle = load_vehicle(real_drive / "vehicle.toml")
     filt = FilterConfig(kind=kind)
     rates = imu.sample_rate_hz()
-    one = OdometryPipeline(vehicle, filt, rates)
+    one = OdometryEstimator(vehicle, filt, rates)
     a = one.feed(imu.t, imu.wheel, imu.gyro_rad_s)
     rng = np.random.default_rng(1)
     sizes = list(rng.integers(1, 400, size=len(imu) // 100 + 10))
     sizes += [len(imu)]
-    many = OdometryPipeline(vehicle, filt, rates)
+    many = OdometryEstimator(vehicle, filt, rates)
     b = _feed_chunks(many, imu.t, imu.wheel, imu.gyro_rad_s, sizes)
     assert len(a.odom) > 11000 and len(a.speeds["left"]) > 11000
     _assert_outputs_equal(a, b)
@@ -112,13 +112,13 @@ def test_one_feed_and_random_chunks_give_identical_arrays_real_drive(real_drive:
 def test_one_feed_and_random_chunks_give_identical_arrays_simulated(short_sim: sim.Drive) -> None:
     imu = short_sim.imu
     filt = FilterConfig()
-    one = OdometryPipeline(short_sim.vehicle, filt, short_sim.rate_hz)
+    one = OdometryEstimator(short_sim.vehicle, filt, short_sim.rate_hz)
     a = one.feed(imu.t, imu.wheel, imu.gyro_rad_s)
     rng = np.random.default_rng(2)
     # mostly small chunks (as the daemon's serial reads), some single samples, some large
     sizes = list(rng.choice([1, 3, 8, 37, 250, 5000], size=4000, p=[0.1, 0.2, 0.3, 0.2, 0.15, 0.05]))
     sizes += [len(imu.t)]
-    many = OdometryPipeline(short_sim.vehicle, filt, short_sim.rate_hz)
+    many = OdometryEstimator(short_sim.vehicle, filt, short_sim.rate_hz)
     b = _feed_chunks(many, imu.t, imu.wheel, imu.gyro_rad_s, sizes)
     _assert_outputs_equal(a, b)
     assert one.diagnostics() == many.diagnostics()
@@ -135,7 +135,7 @@ def test_standstill_initialises_and_reseeds_the_bias_and_cruising_is_not_standst
     segs = [(4.0, 0.0, b1), (6.0, 12.0, b1), (4.0, 0.0, b2), (6.0, 12.0, b2)]
     t, g, _ = _synthetic_wheel(rate, segs, axle_axis="+z")
     wheel = WheelConfig(radius_m=RADIUS_M, axle_axis="+z")
-    wp = WheelPipeline("left", wheel, FilterConfig(), rate)
+    wp = WheelEstimator("left", wheel, FilterConfig(), rate)
     out = wp.feed(t, g)
     d = wp.diagnostics()
     reseeds = d["bias_reseed_list"]
@@ -164,7 +164,7 @@ def test_a_stop_shorter_than_bias_init_min_s_does_not_reseed() -> None:
     b = (0.0, 0.0, 0.05)
     segs = [(4.0, 0.0, b), (3.0, 10.0, b), (1.5, 0.0, b), (3.0, 10.0, b)]
     t, g, _ = _synthetic_wheel(rate, segs)
-    wp = WheelPipeline("left", WheelConfig(radius_m=RADIUS_M, axle_axis="+z"), FilterConfig(), rate)
+    wp = WheelEstimator("left", WheelConfig(radius_m=RADIUS_M, axle_axis="+z"), FilterConfig(), rate)
     wp.feed(t, g)
     assert wp.diagnostics()["bias_reseeds"] == 1
 
@@ -176,7 +176,7 @@ def test_kf_and_rls_both_track_the_simulated_wheel_speeds(short_sim: sim.Drive) 
     imu = short_sim.imu
     got = {}
     for kind in ("kf", "rls"):
-        pipe = OdometryPipeline(short_sim.vehicle, FilterConfig(kind=kind), short_sim.rate_hz)
+        pipe = OdometryEstimator(short_sim.vehicle, FilterConfig(kind=kind), short_sim.rate_hz)
         out = pipe.feed(imu.t, imu.wheel, imu.gyro_rad_s)
         for w, v_true in (("left", short_sim.truth_v_left), ("right", short_sim.truth_v_right)):
             b = out.speeds[w]
@@ -203,7 +203,7 @@ def test_outputs_sit_on_the_output_grid_whatever_the_sample_rate(rate_hz: float,
     g = np.concatenate([g_l, g_r])
     order = np.argsort(t, kind="stable")
     vehicle = VehicleConfig(track_width_m=0.555, left=WheelConfig(RADIUS_M, "+z", 0), right=WheelConfig(RADIUS_M, "-z", 1))
-    pipe = OdometryPipeline(vehicle, FilterConfig(output_rate_hz=out_hz), rate_hz)
+    pipe = OdometryEstimator(vehicle, FilterConfig(output_rate_hz=out_hz), rate_hz)
     out = pipe.feed(t[order], w[order], g[order])
     # odometry on the grid j / rate; speeds average the grid intervals [j, j + 1] / rate, stamped at their centres
     for series, half in ((out.speeds["left"].t, 0.5), (out.speeds["right"].t, 0.5), (out.odom.t, 0.0)):
@@ -231,7 +231,7 @@ def test_a_long_radio_gap_is_reported_and_holds_distance_without_inventing_a_tur
     imu = short_sim.imu
     t_gap = (6.5, 8.0)  # 1.5 s without the left wheel, driving straight at 1.8 m/s
     t, w, g = _drop(imu, 0, *t_gap)
-    pipe = OdometryPipeline(short_sim.vehicle, FilterConfig(), short_sim.rate_hz)
+    pipe = OdometryEstimator(short_sim.vehicle, FilterConfig(), short_sim.rate_hz)
     out = pipe.feed(t, w, g)
     d = pipe.diagnostics()
     left = d["wheels"]["left"]
@@ -251,7 +251,7 @@ def test_a_long_radio_gap_is_reported_and_holds_distance_without_inventing_a_tur
     assert d["odometry"]["frozen_steps"] >= int((g1 - g0) * 100) - 1
     # the heading after the gap is that without the gap (holding one wheel while the other rolls 2.7 m would have
     # turned the track by 2.7 / 0.555 rad); the position lags by the distance driven in the gap
-    ref = OdometryPipeline(short_sim.vehicle, FilterConfig(), short_sim.rate_hz).feed(imu.t, imu.wheel, imu.gyro_rad_s)
+    ref = OdometryEstimator(short_sim.vehicle, FilterConfig(), short_sim.rate_hz).feed(imu.t, imu.wheel, imu.gyro_rad_s)
     k = int(np.searchsorted(od.t, 9.0))
     assert ref.odom.t[k] == od.t[k]
     assert abs(od.yaw_enu[k] - ref.odom.yaw_enu[k]) < 0.01
@@ -262,11 +262,11 @@ def test_a_long_radio_gap_is_reported_and_holds_distance_without_inventing_a_tur
 def test_short_gaps_are_bridged_and_counted(short_sim: sim.Drive) -> None:
     imu = short_sim.imu
     t, w, g = _drop(imu, 1, 10.0, 10.0 + 0.8 * GAP_BRIDGE_S)
-    pipe = OdometryPipeline(short_sim.vehicle, FilterConfig(), short_sim.rate_hz)
+    pipe = OdometryEstimator(short_sim.vehicle, FilterConfig(), short_sim.rate_hz)
     out = pipe.feed(t, w, g)
     right = pipe.diagnostics()["wheels"]["right"]
     assert right["long_gaps"] == 0
-    base = OdometryPipeline(short_sim.vehicle, FilterConfig(), short_sim.rate_hz)
+    base = OdometryEstimator(short_sim.vehicle, FilterConfig(), short_sim.rate_hz)
     base.feed(imu.t, imu.wheel, imu.gyro_rad_s)
     assert right["gap_lost_s"] - base.diagnostics()["wheels"]["right"]["gap_lost_s"] > 0.7 * GAP_BRIDGE_S
     rt = out.speeds["right"].t
@@ -276,7 +276,7 @@ def test_short_gaps_are_bridged_and_counted(short_sim: sim.Drive) -> None:
 def test_a_silent_wheel_does_not_stall_the_odometry(short_sim: sim.Drive) -> None:
     imu = short_sim.imu
     t, w, g = _drop(imu, 1, 20.0, 1e9)  # the right node dies at 20 s
-    pipe = OdometryPipeline(short_sim.vehicle, FilterConfig(), short_sim.rate_hz)
+    pipe = OdometryEstimator(short_sim.vehicle, FilterConfig(), short_sim.rate_hz)
     out = pipe.feed(t, w, g)
     t_left_end = t[w == 0][-1]
     assert out.odom.t[-1] > t_left_end - 1.1  # advanced to within SILENT_WHEEL_S of the live wheel
@@ -290,10 +290,10 @@ def test_a_gap_longer_than_silent_wheel_s_gives_the_same_outputs_however_chunked
     # gap while it is silent (pose held); feeding it at once must give the same arrays and counters
     imu = short_sim.imu
     t, w, g = _drop(imu, 1, 12.0, 12.0 + SILENT_WHEEL_S + 0.6)
-    one = OdometryPipeline(short_sim.vehicle, FilterConfig(), short_sim.rate_hz)
+    one = OdometryEstimator(short_sim.vehicle, FilterConfig(), short_sim.rate_hz)
     a = one.feed(t, w, g)
     edges = [*np.searchsorted(t, np.arange(t[0], t[-1], 0.01)), len(t)]
-    many = OdometryPipeline(short_sim.vehicle, FilterConfig(), short_sim.rate_hz)
+    many = OdometryEstimator(short_sim.vehicle, FilterConfig(), short_sim.rate_hz)
     b = _feed_chunks(many, t, w, g, list(np.diff(edges)))
     _assert_outputs_equal(a, b)
     d = one.diagnostics()
@@ -314,18 +314,18 @@ def test_non_increasing_and_non_finite_samples_are_dropped_and_counted() -> None
     t_bad[1000] = np.nan
     g_bad[1100, 1] = np.inf
     wheel = WheelConfig(radius_m=RADIUS_M, axle_axis="+z")
-    a = WheelPipeline("left", wheel, FilterConfig(), 400.0)
+    a = WheelEstimator("left", wheel, FilterConfig(), 400.0)
     out_a = a.feed(t_bad, g_bad)
     keep = np.ones(t.size, bool)
     keep[[500, 900, 1000, 1100]] = False
-    b = WheelPipeline("left", wheel, FilterConfig(), 400.0)
+    b = WheelEstimator("left", wheel, FilterConfig(), 400.0)
     out_b = b.feed(t[keep], g[keep])
     assert a.diagnostics()["dropped_non_increasing"] == 4
     assert np.array_equal(out_a.speed_m_s, out_b.speed_m_s) and np.array_equal(out_a.t, out_b.t)
 
 
 def test_bad_input_is_refused() -> None:
-    pipe = OdometryPipeline(VehicleConfig(), FilterConfig(), 1660.0)
+    pipe = OdometryEstimator(VehicleConfig(), FilterConfig(), 1660.0)
     with pytest.raises(ValueError, match="wheel_index"):
         pipe.feed(np.array([1.0]), np.array([2]), np.zeros((1, 3)))
     with pytest.raises(ValueError, match="wheel_index"):
@@ -335,6 +335,6 @@ def test_bad_input_is_refused() -> None:
     with pytest.raises(ValueError, match="shape"):
         pipe.feed(np.array([1.0]), np.array([0]), np.zeros((1, 2)))
     with pytest.raises(ValueError, match="sample_rate_hz"):
-        WheelPipeline("left", WheelConfig(), FilterConfig(), 0.0)
+        WheelEstimator("left", WheelConfig(), FilterConfig(), 0.0)
     assert len(SpeedBatch.empty("left")) == 0
     assert math.isfinite(pipe.diagnostics()["odometry"]["track_width_m"])

@@ -16,10 +16,11 @@ import pyproj
 import pytest
 from pynmeagps.nmeahelpers import calc_checksum
 
-from inertial_gateway import cli, drive, process, sim
+from inertial_gateway import cli, interchange, processing
 from inertial_gateway.config import FilterConfig, FusionConfig
-from inertial_gateway.drive import DriveError, read_drive, read_imu
-from inertial_gateway.pipeline import OdometryPipeline
+from inertial_gateway.interchange import DriveError, read_drive, read_imu
+from inertial_gateway.pipeline import OdometryEstimator
+from inertial_gateway.sim import model as sim
 
 REAL_RADIUS_RTK_M = 0.2922  # the WID README: effective rolling radius from RTK (vehicle.toml says 0.30)
 
@@ -29,17 +30,17 @@ def _rows(path: Path) -> list[list[str]]:
         return [r for r in csv.reader(fh) if r and not r[0].startswith("#")]
 
 
-def _sim_drive(d: sim.Drive) -> drive.Drive:
+def _sim_drive(d: sim.SimulatedDrive) -> interchange.Drive:
     """An in-memory drive (interchange data) from a simulated one, without the CSV round trip."""
     ok = d.gps_fix != 0
-    return drive.Drive(
+    return interchange.Drive(
         path=Path(f"sim-{d.scenario}-{d.seed}"),
         vehicle=d.vehicle,
-        imu=drive.ImuData(d.imu.t, d.imu.wheel, d.imu.gyro_rad_s),
-        gps=drive.GpsData(d.gps_t[ok], d.gps_lat[ok], d.gps_lon[ok], d.gps_alt[ok], d.gps_fix[ok], d.gps_hdop[ok],
+        imu=interchange.ImuData(d.imu.t, d.imu.wheel, d.imu.gyro_rad_s),
+        gps=interchange.GpsData(d.gps_t[ok], d.gps_lat[ok], d.gps_lon[ok], d.gps_alt[ok], d.gps_fix[ok], d.gps_hdop[ok],
                           source="sim", rows_no_fix=int((~ok).sum())),
-        heading=drive.HeadingData(d.heading_t, d.heading_yaw_enu, source="sim"),
-        truth=drive.TruthData(d.truth_t, d.truth_x, d.truth_y, d.truth_yaw, d.truth_v_left, d.truth_v_right),
+        heading=interchange.HeadingData(d.heading_t, d.heading_yaw_enu, source="sim"),
+        truth=interchange.TruthData(d.truth_t, d.truth_x, d.truth_y, d.truth_yaw, d.truth_v_left, d.truth_v_right),
     )
 
 
@@ -77,7 +78,7 @@ def test_real_drive_processes_end_to_end(real_drive: Path, real_out: tuple[Path,
     # speeds.csv: both wheels at 100 Hz on the grid; scaled by the RTK radius the speeds match truth to 0.03 m/s
     rows = _rows(out / "speeds.csv")
     assert rows[0] == ["t", "wheel", "omega", "bias", "speed"]
-    truth = drive.read_truth(real_drive / "truth.csv")
+    truth = interchange.read_truth(real_drive / "truth.csv")
     for w, v_true in (("left", truth.v_left_m_s), ("right", truth.v_right_m_s)):
         r = np.array([[float(x[0]), float(x[4]), float(x[2])] for x in rows[1:] if x[1] == w])
         assert 11600 < len(r) < 11800
@@ -150,14 +151,14 @@ def test_husky_loop_accuracy_targets() -> None:
     results = {}
     for label, gyro in (("as simulated", d.imu.gyro_rad_s), ("bias changes removed", d.imu.gyro_rad_s - bias_change)):
         dr = _sim_drive(d)
-        pipe = OdometryPipeline(dr.vehicle, FilterConfig(), dr.imu.sample_rate_hz())
+        pipe = OdometryEstimator(dr.vehicle, FilterConfig(), dr.imu.sample_rate_hz())
         pipe.set_origin(float(d.truth_x[0]), float(d.truth_y[0]), float(d.truth_yaw[0]))  # standing still there
         out = pipe.run(dr.imu.t, dr.imu.wheel, np.ascontiguousarray(gyro))
         assert dr.truth is not None
-        sp = process.score_speed(out, dr.truth)
+        sp = processing.score_speed(out, dr.truth)
         for w in ("left", "right"):
             assert sp[w]["rmse_pct_of_mean_speed"] <= 1.0, (label, sp[w])  # measured 0.16 %
-        results[label] = process.score_track(out.odom.t, out.odom.x_m, out.odom.y_m, dr.truth)
+        results[label] = processing.score_track(out.odom.t, out.odom.x_m, out.odom.y_m, dr.truth)
         assert results[label]["path_length_m"] > 240
         assert pipe.diagnostics()["wheels"]["left"]["bias_reseeds"] == 3  # the start and the two stops
     sim_, ideal = results["as simulated"], results["bias changes removed"]
@@ -167,12 +168,12 @@ def test_husky_loop_accuracy_targets() -> None:
 
 
 @pytest.fixture(scope="module")
-def car() -> sim.Drive:
+def car() -> sim.SimulatedDrive:
     return sim.simulate("car", seed=3, rate_hz=208.0, keep_components=False)
 
 
-def test_car_with_a_disturbed_compass_fused_beats_dead_reckoning_and_gps(car: sim.Drive, tmp_path: Path) -> None:
-    report = process.process_loaded(_sim_drive(car), tmp_path, FilterConfig(), FusionConfig(), plots=False)
+def test_car_with_a_disturbed_compass_fused_beats_dead_reckoning_and_gps(car: sim.SimulatedDrive, tmp_path: Path) -> None:
+    report = processing.process_loaded(_sim_drive(car), tmp_path, FilterConfig(), FusionConfig(), plots=False)
     acc = report["accuracy"]
     fused, gps = acc["fused"]["rmse_m"], acc["raw_gps"]["rmse_m"]
     dr = acc["dead_reckoning"]["anchored"]["rmse_m"]
@@ -181,7 +182,7 @@ def test_car_with_a_disturbed_compass_fused_beats_dead_reckoning_and_gps(car: si
     assert report["counts"]["gps_rejected"] is not None and report["counts"]["gps_fixes_used"] > 1000
 
 
-def test_calibration_corrects_a_wrong_wheel_radius(car: sim.Drive, tmp_path: Path) -> None:
+def test_calibration_corrects_a_wrong_wheel_radius(car: sim.SimulatedDrive, tmp_path: Path) -> None:
     dr = _sim_drive(car)
     v = dr.vehicle
     wrong = dataclasses.replace(
@@ -190,11 +191,11 @@ def test_calibration_corrects_a_wrong_wheel_radius(car: sim.Drive, tmp_path: Pat
     )
     dr = dataclasses.replace(dr, vehicle=wrong)
     assert dr.truth is not None
-    before = process.score_speed(
-        OdometryPipeline(wrong, FilterConfig(), dr.imu.sample_rate_hz()).run(dr.imu.t, dr.imu.wheel, dr.imu.gyro_rad_s),
+    before = processing.score_speed(
+        OdometryEstimator(wrong, FilterConfig(), dr.imu.sample_rate_hz()).run(dr.imu.t, dr.imu.wheel, dr.imu.gyro_rad_s),
         dr.truth,
     )
-    report = process.process_loaded(dr, tmp_path, FilterConfig(), FusionConfig(calibrate=True), plots=False)
+    report = processing.process_loaded(dr, tmp_path, FilterConfig(), FusionConfig(calibrate=True), plots=False)
     cal = report["calibration"]
     assert cal["reliable"] and cal["applied"]
     for w in ("left", "right"):
@@ -357,12 +358,12 @@ def test_gps_and_heading_rows_out_of_time_order_are_dropped_and_noted(tmp_path: 
     gps = tmp_path / "gps.csv"
     gps.write_text("t,lat,lon,fix\n0.0,22.3,87.3,1\n0.2,22.3,87.3,1\n0.2,22.3,87.3,1\n0.1,22.3,87.3,1\n"
                    "0.4,22.3,87.3,0\n0.6,22.3,87.3,1\n")
-    g = drive.read_gps_csv(gps)
+    g = interchange.read_gps_csv(gps)
     assert g.t.tolist() == [0.0, 0.2, 0.6] and g.rows_no_fix == 1
     assert g.notes and "2 rows dropped" in g.notes[0] and "line 4" in g.notes[0], g.notes
     head = tmp_path / "heading.csv"
     head.write_text("t,yaw\n0.0,1.0\n0.1,1.1\n0.1,1.2\n0.2,1.3\n")
-    h = drive.read_heading(head)
+    h = interchange.read_heading(head)
     assert h.t.tolist() == [0.0, 0.1, 0.2] and h.yaw_enu.tolist() == [1.0, 1.1, 1.3] and len(h.notes) == 1
 
 
@@ -371,11 +372,11 @@ def test_no_fix_rows_may_have_empty_positions(tmp_path: Path) -> None:
     an empty position on a row with a fix is an error that names the line and the column."""
     gps = tmp_path / "gps.csv"
     gps.write_text("t,lat,lon,alt,fix,hdop\n0.0,22.3,87.3,30,1,1.0\n0.2,,,,0,\n0.4,22.3000001,87.3,30,1,1.0\n")
-    g = drive.read_gps_csv(gps)
+    g = interchange.read_gps_csv(gps)
     assert len(g.t) == 2 and g.rows_no_fix == 1 and np.array_equal(g.t, [0.0, 0.4])
     gps.write_text("t,lat,lon,fix\n0.0,22.3,87.3,1\n0.2,,87.3,1\n")
     with pytest.raises(DriveError, match=r"gps\.csv: line 3: column 'lat': empty value"):
-        drive.read_gps_csv(gps)
+        interchange.read_gps_csv(gps)
 
 
 # ---------------------------------------------------------------------------------------------- reader
@@ -389,7 +390,7 @@ def test_reader_gives_exactly_the_values_float_gives(real_drive: Path) -> None:
     assert np.array_equal(imu.t, ref[:, 0]) and np.array_equal(imu.gyro_rad_s, ref[:, 1:])
     assert np.array_equal(imu.wheel, np.array([r[1] == "right" for r in rows], dtype=np.uint8))
     assert imu.accel_m_s2 is not None and np.array_equal(imu.accel_m_s2[:, 2], [float(r[7]) for r in rows])
-    truth = drive.read_truth(real_drive / "truth.csv")
+    truth = interchange.read_truth(real_drive / "truth.csv")
     assert np.array_equal(truth.x_m, [float(r[1]) for r in _rows(real_drive / "truth.csv")[1:]])
 
 
@@ -410,7 +411,7 @@ def test_reader_accepts_the_layout_variants(real_drive: Path, tmp_path: Path, mo
         out.write(f"n{rng.integers(100)},{gz},{w},{t},{acc[0]},{gx},{acc[1]},{gy},{acc[2]}\r\n")
     path = tmp_path / "imu.csv"
     path.write_text(out.getvalue(), newline="")
-    monkeypatch.setattr(drive, "BLOCK_BYTES", 50_000)  # many blocks: block edges inside the file
+    monkeypatch.setattr(interchange, "BLOCK_BYTES", 50_000)  # many blocks: block edges inside the file
     got = read_imu(path, accel=True)
     assert np.array_equal(got.t, ref.t) and np.array_equal(got.wheel, ref.wheel)
     assert np.array_equal(got.gyro_rad_s, ref.gyro_rad_s)
@@ -428,7 +429,7 @@ def test_reader_accepts_the_layout_variants(real_drive: Path, tmp_path: Path, mo
 def test_gps_nmea_is_read_instead_of_gps_csv(real_drive: Path, tmp_path: Path) -> None:
     folder = tmp_path / "nmea"
     shutil.copytree(real_drive, folder)
-    gps = drive.read_gps_csv(folder / "gps.csv")
+    gps = interchange.read_gps_csv(folder / "gps.csv")
     (folder / "gps.csv").chmod(0o644)
     (folder / "gps.csv").unlink()
     lines = ["# GGA with the drive-clock time as a 't,' prefix"]
@@ -454,20 +455,20 @@ def test_gps_nmea_is_read_instead_of_gps_csv(real_drive: Path, tmp_path: Path) -
 
 def test_progress_bar_writes_lines_when_not_a_terminal() -> None:
     stream = io.StringIO()
-    bar = process.Progress("pipeline", stream=stream)
+    bar = processing.Progress("pipeline", stream=stream)
     for i in range(0, 101, 5):
         bar(i, 100)
     lines = stream.getvalue().splitlines()
     assert lines[0].startswith("pipeline: 0 %") and lines[-1].startswith("pipeline: 100 %") and len(lines) == 11
     quiet = io.StringIO()
-    process.Progress("x", stream=quiet, enabled=False)(1, 2)
+    processing.Progress("x", stream=quiet, enabled=False)(1, 2)
     assert quiet.getvalue() == ""
 
 
 def test_initial_yaw_falls_back_to_the_gps_course() -> None:
     t = np.arange(10.0)
     east, north = 500000.0 + 3.0 * t, 4e6 + 3.0 * t
-    yaw, source = process.initial_yaw(None, t, east, north)
+    yaw, source = processing.initial_yaw(None, t, east, north)
     assert source == "gps course" and yaw == pytest.approx(math.pi / 4)
-    yaw, source = process.initial_yaw(drive.HeadingData(np.array([0.0]), np.array([1.25])), t, east, north)
+    yaw, source = processing.initial_yaw(interchange.HeadingData(np.array([0.0]), np.array([1.25])), t, east, north)
     assert yaw == 1.25 and source == "heading.csv"

@@ -298,7 +298,7 @@ def _synthetic_streams(seconds: float = 4.0) -> tuple[list[tuple[float, str, byt
 
 
 def test_export_writes_a_drive_the_reader_accepts(tmp_path: Path) -> None:
-    from inertial_gateway.drive import read_drive
+    from inertial_gateway.interchange import read_drive
     from inertial_gateway.recording import export_drive
 
     reads, _ = _synthetic_streams(4.0)
@@ -334,7 +334,7 @@ def test_export_writes_a_drive_the_reader_accepts(tmp_path: Path) -> None:
 
 def _record_like_the_daemon(path: Path, reads: list[tuple[float, str, bytes]], cfg: GatewayConfig) -> int:
     """Run the real GatewayCore on the reads and record inputs and outputs as the daemon's _handle does."""
-    from inertial_gateway.daemon import GatewayCore
+    from inertial_gateway.core import GatewayCore
 
     core = GatewayCore(cfg)
     n_out = 0

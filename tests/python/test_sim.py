@@ -18,21 +18,22 @@ import serial
 from pynmeagps import VALCKSUM, NMEAReader
 from pynmeagps.nmeahelpers import calc_checksum
 
-from inertial_gateway import serialsim, sim
 from inertial_gateway.config import load_vehicle
 from inertial_gateway.gnss import GnssFix, GnssParser, Heading
+from inertial_gateway.sim import model as sim
+from inertial_gateway.sim import player as serialsim
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
-def short_drive() -> sim.Drive:
+def short_drive() -> sim.SimulatedDrive:
     """The quick scenario at the paper's 1660 Hz, with the noise-free components kept."""
     return sim.simulate("short", seed=7, rate_hz=1660.0)
 
 
 @pytest.fixture(scope="module")
-def car_drive() -> sim.Drive:
+def car_drive() -> sim.SimulatedDrive:
     """The car scenario at a low gyro rate (GPS and compass do not depend on it)."""
     return sim.simulate("car", seed=11, rate_hz=104.0)
 
@@ -42,11 +43,11 @@ def _csv(path: Path) -> list[list[str]]:
         return list(csv.reader(fh))
 
 
-def _truth_speed(drive: sim.Drive, node: int, t: np.ndarray) -> np.ndarray:
+def _truth_speed(drive: sim.SimulatedDrive, node: int, t: np.ndarray) -> np.ndarray:
     return np.interp(t, drive.truth_t, drive.truth_v_left if node == 0 else drive.truth_v_right)
 
 
-def _truth_yaw_rate(drive: sim.Drive, t: np.ndarray) -> np.ndarray:
+def _truth_yaw_rate(drive: sim.SimulatedDrive, t: np.ndarray) -> np.ndarray:
     wz = np.gradient(np.unwrap(drive.truth_yaw), drive.truth_t)
     return np.interp(t, drive.truth_t, wz)
 
@@ -75,7 +76,7 @@ def test_same_seed_same_drive_other_seed_other_drive(tmp_path: Path) -> None:
 # ---------------------------------------------------------------------------------------------- rim sensor physics
 
 
-def test_axle_axis_reads_wheel_spin_times_sign_plus_bias(short_drive: sim.Drive) -> None:
+def test_axle_axis_reads_wheel_spin_times_sign_plus_bias(short_drive: sim.SimulatedDrive) -> None:
     d = short_drive
     noise = sim.gyro_noise_numbers("lsm6ds33", d.rate_hz)
     for ws in d.wheels:
@@ -106,7 +107,7 @@ def test_axle_axis_reads_wheel_spin_times_sign_plus_bias(short_drive: sim.Drive)
         assert np.allclose(counts, np.rint(counts), atol=1e-6)
 
 
-def test_in_plane_axes_see_the_yaw_rate_turning_with_the_wheel(short_drive: sim.Drive) -> None:
+def test_in_plane_axes_see_the_yaw_rate_turning_with_the_wheel(short_drive: sim.SimulatedDrive) -> None:
     d = short_drive
     for ws in d.wheels:
         k, _sign = sim.axis_index(ws.axle_axis)
@@ -129,7 +130,7 @@ def test_in_plane_axes_see_the_yaw_rate_turning_with_the_wheel(short_drive: sim.
         assert abs(abs(ang[-1] - ang[0]) - turned_wheel) < 0.02 * turned_wheel
 
 
-def test_accelerometer_sees_gravity_turning_with_the_wheel_plus_centripetal(short_drive: sim.Drive) -> None:
+def test_accelerometer_sees_gravity_turning_with_the_wheel_plus_centripetal(short_drive: sim.SimulatedDrive) -> None:
     d = short_drive
     g = sim.G_M_S2
     r_s = sim.HUSKY.rim_sensor_radius_m
@@ -171,7 +172,7 @@ def test_mounting_is_a_rotation_for_every_axle_axis() -> None:
         assert np.allclose(s[:, k], sign * body[:, 2])
 
 
-def test_radio_loss_removes_whole_packets_and_rows_arrive_interleaved(short_drive: sim.Drive) -> None:
+def test_radio_loss_removes_whole_packets_and_rows_arrive_interleaved(short_drive: sim.SimulatedDrive) -> None:
     d = short_drive
     imu = d.imu
     for ws in d.wheels:
@@ -206,7 +207,7 @@ def test_gauss_markov_wander_has_its_variance_and_correlation_time() -> None:
 # ---------------------------------------------------------------------------------------------- GPS and compass
 
 
-def test_gps_error_statistics_outliers_and_no_fix(car_drive: sim.Drive, tmp_path: Path) -> None:
+def test_gps_error_statistics_outliers_and_no_fix(car_drive: sim.SimulatedDrive, tmp_path: Path) -> None:
     d = car_drive
     gm = sim.get_scenario("car").gps
     out = sim.write_drive(d, tmp_path / "car")
@@ -243,7 +244,7 @@ def test_gps_error_statistics_outliers_and_no_fix(car_drive: sim.Drive, tmp_path
     assert np.corrcoef(err_e[~outl][:-lag], err_e[~outl][lag:])[0, 1] > 0.3
 
 
-def test_compass_has_offset_wander_and_noise(car_drive: sim.Drive) -> None:
+def test_compass_has_offset_wander_and_noise(car_drive: sim.SimulatedDrive) -> None:
     d = car_drive
     hm = sim.get_scenario("car").heading
     truth_yaw = np.interp(d.heading_t, d.truth_t, np.unwrap(d.truth_yaw))
@@ -290,7 +291,7 @@ def test_truth_wheel_speeds_match_the_trajectory() -> None:
     assert abs(lat - 22.3149) < 1e-6 and abs(lon - 87.3105) < 1e-6
 
 
-def test_car_scenario_reaches_8_m_s_with_a_car_geometry(car_drive: sim.Drive) -> None:
+def test_car_scenario_reaches_8_m_s_with_a_car_geometry(car_drive: sim.SimulatedDrive) -> None:
     d = car_drive
     v = 0.5 * (d.truth_v_left + d.truth_v_right)
     assert 7.9 < v.max() <= 8.0 + 1e-6
@@ -300,7 +301,7 @@ def test_car_scenario_reaches_8_m_s_with_a_car_geometry(car_drive: sim.Drive) ->
     assert np.abs(d.imu.gyro_rad_s).max() < 32767 * lsb
 
 
-def test_written_drive_follows_the_interchange_layout(short_drive: sim.Drive, tmp_path: Path) -> None:
+def test_written_drive_follows_the_interchange_layout(short_drive: sim.SimulatedDrive, tmp_path: Path) -> None:
     out = sim.write_drive(short_drive, tmp_path / "short")
     table = _csv(out / "imu.csv")
     assert table[0] == ["t", "wheel", "gx", "gy", "gz", "ax", "ay", "az"]
@@ -324,7 +325,7 @@ def test_written_drive_follows_the_interchange_layout(short_drive: sim.Drive, tm
     meta = json.loads((out / "truth.json").read_text())
     assert meta["seed"] == 7 and meta["utm_zone"] == "45N"
     # the project's own drive reader takes it as is
-    from inertial_gateway.drive import read_drive
+    from inertial_gateway.interchange import read_drive
 
     drive = read_drive(out)
     assert len(drive.imu.t) == len(rows)
@@ -447,7 +448,7 @@ def test_serial_mode_plays_real_frames_and_nmea_into_ptys(tmp_path: Path) -> Non
     assert abs(np.angle(np.exp(1j * (heads[0].yaw_enu - drive.heading_yaw_enu[0])))) < 1e-3
 
 
-def test_vectornav_ins_sentences_carry_yaw_and_a_valid_checksum(short_drive: sim.Drive) -> None:
+def test_vectornav_ins_sentences_carry_yaw_and_a_valid_checksum(short_drive: sim.SimulatedDrive) -> None:
     d = short_drive
     sentences = [s for _, s in serialsim.gps_schedule(d, "vectornav")]
     assert len(sentences) == len(d.gps_t)
@@ -470,10 +471,10 @@ def test_vectornav_ins_sentences_carry_yaw_and_a_valid_checksum(short_drive: sim
 
 
 def test_demo_config_points_the_daemon_at_the_ptys_and_monitor_scores_against_truth(
-    short_drive: sim.Drive, tmp_path: Path
+    short_drive: sim.SimulatedDrive, tmp_path: Path
 ) -> None:
-    from inertial_gateway import demo
     from inertial_gateway.client import Pose, WheelSpeed
+    from inertial_gateway.commands import demo
     from inertial_gateway.config import load_gateway
 
     out = sim.write_drive(short_drive, tmp_path / "drive")

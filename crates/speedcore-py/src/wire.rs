@@ -9,7 +9,10 @@ use pyo3::types::{PyBytes, PyDict, PyList};
 
 use speedcore::decoder::{Event, FrameDecoder as Decoder, Samples, Stats};
 use speedcore::encoder::{self, FrameEncoder as Encoder};
-use speedcore::protocol::{NodeStatus, ReceiverStatus, PROTOCOL_VERSION};
+use speedcore::protocol::{
+    NodeStatus, ReceiverStatus, ACCEL_FULL_SCALES, GYRO_FULL_SCALES, MAX_GYRO_SAMPLES,
+    OUTPUT_DATA_RATES, PROTOCOL_VERSION,
+};
 
 use crate::arrays::DETACH_MIN_BYTES;
 use crate::errors::{to_py, FrameError};
@@ -339,6 +342,13 @@ fn crc16_ccitt_py(data: &Bound<'_, PyAny>) -> PyResult<u16> {
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("PROTOCOL_VERSION", PROTOCOL_VERSION)?;
+    // the sensor tables of the `cfg` byte (docs/protocol.md), so that Python (the simulator) never copies them
+    let tables = PyDict::new(m.py());
+    tables.set_item("GYRO_FULL_SCALES", GYRO_FULL_SCALES.to_vec())?;
+    tables.set_item("ACCEL_FULL_SCALES", ACCEL_FULL_SCALES.to_vec())?;
+    tables.set_item("OUTPUT_DATA_RATES", OUTPUT_DATA_RATES.to_vec())?;
+    tables.set_item("MAX_GYRO_SAMPLES", MAX_GYRO_SAMPLES)?;
+    m.add("PROTOCOL_TABLES", tables)?;
     m.add_class::<PyFrameDecoder>()?;
     m.add_class::<PyFrameEncoder>()?;
     m.add_function(wrap_pyfunction!(encode_receiver_status_py, m)?)?;

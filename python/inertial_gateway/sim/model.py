@@ -1,6 +1,6 @@
 """Simulated drives: a differential-drive vehicle with two rim-mounted inertial speed sensors, GPS and a compass.
 
-`simulate(scenario, seed)` returns a `Drive` (numpy arrays in memory); `write_drive(drive, out_dir)` writes it in the
+`simulate(scenario, seed)` returns a `SimulatedDrive` (numpy arrays in memory); `write_drive(drive, out_dir)` writes it in the
 interchange layout of ``shared/interchange.md`` (imu.csv, gps.csv, heading.csv, vehicle.toml) plus truth.csv (and
 truth.json, the simulation's settings). ``inertial-gateway simulate --scenario NAME --out DRIVE`` does both;
 with ``--serial`` it plays the drive in real time into pseudo-terminals instead (see `serialsim`).
@@ -59,14 +59,11 @@ Compass / INS yaw
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import datetime as _dt
 import json
 import math
-import time
 import zlib
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -74,18 +71,22 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from inertial_gateway.config import VehicleConfig, WheelConfig
+from .. import speedcore
+from ..config import VehicleConfig, WheelConfig
+from ..gnss import wrap_angle
 
 F64 = npt.NDArray[np.float64]
 
 G_M_S2 = 9.80665
 DEG = math.pi / 180.0
 WHEELS = ("left", "right")
-# docs/protocol.md: gyro full scale (dps) -> sensitivity (mdps/LSB); accelerometer full scale (g) -> mg/LSB
-GYRO_SENSITIVITY_MDPS = {125: 4.375, 245: 8.75, 500: 17.50, 1000: 35.0, 2000: 70.0}
-ACCEL_SENSITIVITY_MG = {2: 0.061, 4: 0.122, 8: 0.244, 16: 0.488}
-ODR_TABLE_HZ = (104, 208, 416, 833, 1660, 800, 400, 200)
-SAMPLES_PER_PACKET = 4
+# docs/protocol.md, from speedcore's tables: gyro full scale (dps) -> sensitivity (mdps/LSB); accelerometer full
+# scale (g) -> mg/LSB; the output data rates; gyro samples per radio packet
+_TABLES = speedcore.PROTOCOL_TABLES
+GYRO_SENSITIVITY_MDPS = {dps: mdps for _, dps, mdps in _TABLES["GYRO_FULL_SCALES"]}
+ACCEL_SENSITIVITY_MG = {g: mg for _, g, mg in _TABLES["ACCEL_FULL_SCALES"]}
+ODR_TABLE_HZ = tuple(hz for _, hz in _TABLES["OUTPUT_DATA_RATES"])
+SAMPLES_PER_PACKET = int(_TABLES["MAX_GYRO_SAMPLES"])
 KHARAGPUR_LAT_LON = (22.3149, 87.3105)  # IIT Kharagpur campus
 # Start of every simulated drive (drive t = 0), UTC; GPS epochs fall on whole 0.2 s of this clock.
 DRIVE_EPOCH_UTC = _dt.datetime(2024, 3, 15, 5, 30, 0, tzinfo=_dt.UTC)
@@ -363,7 +364,6 @@ class GyroNoiseNumbers:
 
 def gyro_noise_numbers(preset: str, sample_rate_hz: float) -> GyroNoiseNumbers:
     """The noise of a gyro preset from `speedcore.GyroNoise` (the one source of these numbers)."""
-    from inertial_gateway import speedcore
 
     noise = getattr(speedcore.GyroNoise, preset)()
     return GyroNoiseNumbers(
@@ -636,7 +636,7 @@ def rim_kinematics(
 
 
 @dataclass
-class WheelStream:
+class SimulatedWheel:
     """Every sample one rim sensor produced (lost packets included), and its radio packets.
 
     Sample arrays are per sample (M); packet arrays per GYRO packet (P); status arrays per node STATUS packet."""
@@ -682,7 +682,7 @@ class ImuTable:
 
 
 @dataclass
-class Drive:
+class SimulatedDrive:
     """A simulated drive in memory. Positions are UTM metres (easting x, northing y) in ``utm_epsg``."""
 
     scenario: str
@@ -694,7 +694,7 @@ class Drive:
     origin_lat_lon: tuple[float, float]
     epoch_utc: _dt.datetime
     duration_s: float
-    wheels: tuple[WheelStream, WheelStream]
+    wheels: tuple[SimulatedWheel, SimulatedWheel]
     imu: ImuTable
     # GPS at 5 Hz: fix 0 rows carry NaN position
     gps_t: F64
@@ -734,14 +734,10 @@ class Drive:
         return {
             "x": np.interp(t, self.truth_t, self.truth_x),
             "y": np.interp(t, self.truth_t, self.truth_y),
-            "yaw": _wrap(np.interp(t, self.truth_t, yaw)),
+            "yaw": wrap_angle(np.interp(t, self.truth_t, yaw)),
             "v_left": np.interp(t, self.truth_t, self.truth_v_left),
             "v_right": np.interp(t, self.truth_t, self.truth_v_right),
         }
-
-
-def _wrap(a: F64) -> F64:
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
 def utm_epsg_for(lat: float, lon: float) -> tuple[int, str]:
@@ -764,7 +760,7 @@ def _simulate_wheel(
     rate_hz: float,
     duration_s: float,
     keep_components: bool,
-) -> WheelStream:
+) -> SimulatedWheel:
     name = WHEELS[side_index]
     side = -1 if side_index == 0 else 1
     veh, radio = sc.vehicle, sc.radio
@@ -853,7 +849,7 @@ def _simulate_wheel(
     drift = radio.node_drift_ppm_sigma * rng_t.standard_normal()
     offset_us = rng_t.uniform(0, 2**32)
     battery = 4050.0 - 0.4 * status_t + rng_r.normal(0, 4.0, len(status_t))  # a slowly draining Li-ion cell
-    return WheelStream(
+    return SimulatedWheel(
         name=name,
         node=side_index,
         axle_axis=axle,
@@ -877,7 +873,7 @@ def _simulate_wheel(
     )
 
 
-def _imu_table(wheels: tuple[WheelStream, WheelStream], seed: int, jitter_s: float, keep: bool) -> ImuTable:
+def _imu_table(wheels: tuple[SimulatedWheel, SimulatedWheel], seed: int, jitter_s: float, keep: bool) -> ImuTable:
     """Received samples of both wheels, in packet arrival order, with jittered timestamps."""
     idx_parts, wheel_parts, arr_parts = [], [], []
     for ws in wheels:
@@ -940,7 +936,7 @@ def simulate(
     rate_hz: float = 1660.0,
     duration_scale: float = 1.0,
     keep_components: bool = True,
-) -> Drive:
+) -> SimulatedDrive:
     """Simulate a drive. ``rate_hz`` is the gyro output data rate per wheel (1660 Hz as the paper; 208 or 104 for
     quick tests); ``duration_scale`` scales straights and standstills; ``keep_components`` keeps the noise-free
     gyro and the bias per sample (for tests; costs memory)."""
@@ -1077,7 +1073,7 @@ def simulate(
         },
         "gps": {"fixes": int(ng), "no_fix": int(no_fix.sum()), "outliers": int(outlier.sum())},
     }
-    return Drive(
+    return SimulatedDrive(
         scenario=sc.name,
         seed=int(seed),
         rate_hz=float(rate_hz),
@@ -1102,11 +1098,11 @@ def simulate(
         gps_speed_m_s=gps_speed,
         gps_course_deg=gps_course,
         heading_t=heading_t,
-        heading_yaw_enu=_wrap(yaw_meas),
+        heading_yaw_enu=wrap_angle(yaw_meas),
         truth_t=truth_t,
         truth_x=tx,
         truth_y=ty,
-        truth_yaw=_wrap(tyaw),
+        truth_yaw=wrap_angle(tyaw),
         truth_v_left=v_left,
         truth_v_right=v_right,
         meta=meta,
@@ -1125,7 +1121,7 @@ def _write_rows(path: Path, header: str, fmt: str, columns: list[F64]) -> None:
         fh.write("".join([fmt % tuple(r) for r in rows]))
 
 
-def write_drive(drive: Drive, out_dir: str | Path) -> Path:
+def write_drive(drive: SimulatedDrive, out_dir: str | Path) -> Path:
     """Write the drive in the interchange layout (imu.csv, gps.csv, heading.csv, vehicle.toml) plus truth.csv and
     truth.json (settings and counts). Returns the folder."""
     out = Path(out_dir)
@@ -1181,79 +1177,3 @@ def write_drive(drive: Drive, out_dir: str | Path) -> Path:
     )
     (out / "truth.json").write_text(json.dumps(drive.meta, indent=2) + "\n")
     return out
-
-
-# ============================================================================================== CLI
-
-
-def _float_in(lo: float, hi: float) -> Callable[[str], float]:
-    """An argparse type: a float in [lo, hi] (argparse then reports a bad value and exits 2)."""
-
-    def parse(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-        if not lo <= v <= hi:
-            raise argparse.ArgumentTypeError(f"must be in {lo:g} .. {hi:g}, got {text}")
-        return v
-
-    return parse
-
-
-def add_simulate_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of ``inertial-gateway simulate``."""
-    parser.add_argument("--scenario", default="husky-loop", choices=sorted(SCENARIOS), help="built-in scenario (default husky-loop)")
-    parser.add_argument("--out", help="write the drive (interchange layout with truth) into this folder")
-    parser.add_argument("--seed", type=int, default=0, help="seed of every random source (default 0)")
-    parser.add_argument("--rate-hz", type=_float_in(10.0, 20_000.0), default=1660.0,
-                        help="gyro rate per wheel, 10 .. 20000 (default 1660)")
-    parser.add_argument("--duration-scale", type=_float_in(0.01, 100.0), default=1.0,
-                        help="scale straights and standstills, 0.01 .. 100 (default 1)")
-    parser.add_argument("--serial", action="store_true", help="play the drive in real time into pseudo-terminals")
-    parser.add_argument("--ports-file", help="--serial: write the pty paths (JSON) here")
-    parser.add_argument("--gps-format", choices=("nmea", "vectornav"), default="nmea", help="--serial: GPS port format")
-    parser.add_argument("--duration", type=float, default=None, help="--serial: stop after this many seconds")
-    parser.add_argument(
-        "--wait-reader-s",
-        type=float,
-        default=10.0,
-        help="--serial: wait up to this long for both ports to be opened before playing (0: no wait)",
-    )
-    parser.add_argument("--start-s", type=float, default=0.0, help="--serial: start playing at this drive time")
-
-
-def main_simulate(args: argparse.Namespace) -> int:
-    """``inertial-gateway simulate``: write a drive, or play it into pseudo-terminals (``--serial``)."""
-    if not args.serial and not args.out:
-        print("simulate: give --out DRIVE (or --serial)")
-        return 2
-    if args.serial and round(args.rate_hz) not in ODR_TABLE_HZ:
-        print(f"simulate: --serial needs a gyro rate of the protocol's ODR table {ODR_TABLE_HZ}, got {args.rate_hz}")
-        return 2
-    t0 = time.perf_counter()
-    drive = simulate(
-        args.scenario, seed=args.seed, rate_hz=args.rate_hz, duration_scale=args.duration_scale, keep_components=False
-    )
-    t1 = time.perf_counter()
-    print(
-        f"simulated {drive.scenario} (seed {drive.seed}): {drive.duration_s:.1f} s, "
-        f"{drive.meta['path_length_m']:.0f} m, {len(drive.imu.t)} IMU samples, {len(drive.gps_t)} GPS epochs "
-        f"in {t1 - t0:.1f} s",
-        flush=True,
-    )
-    if args.out:
-        write_drive(drive, args.out)
-        print(f"wrote {args.out} in {time.perf_counter() - t1:.1f} s", flush=True)
-    if args.serial:
-        from inertial_gateway import serialsim
-
-        return serialsim.play_drive(
-            drive,
-            ports_file=args.ports_file,
-            gps_format=args.gps_format,
-            duration_s=args.duration,
-            wait_reader_s=args.wait_reader_s,
-            start_s=args.start_s,
-        )
-    return 0

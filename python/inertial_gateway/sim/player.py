@@ -5,7 +5,7 @@ of docs/protocol.md, made by the Rust encoder (`speedcore.FrameEncoder`, one per
 `speedcore.encode_receiver_status`); the GPS port carries NMEA 0183 (RMC + GGA per fix and HDT per heading, built
 with pynmeagps) or VectorNav ASCII (``$VNINS``). A reader (the daemon, with real pyserial) opens the slave paths.
 
-What the wheel stream carries, from the `sim.Drive`:
+What the wheel stream carries, from the `model.SimulatedDrive`:
 
 - GYRO packets of 4 samples per node, in send order; the node's ``t_us`` is its own ``micros()`` (random offset,
   drift of tens of ppm, wrapping u32) at the first sample; ``rx_t_us`` the receiver's ``micros()`` at arrival.
@@ -43,11 +43,9 @@ from typing import Any
 
 import numpy as np
 
-from inertial_gateway.sim import ACCEL_SENSITIVITY_MG, GYRO_SENSITIVITY_MDPS, ODR_TABLE_HZ, Drive
-
-GPS_EPOCH = _dt.datetime(1980, 1, 6, tzinfo=_dt.UTC)
-GPS_UTC_LEAP_S = 18  # GPS - UTC since 2017-01-01
-KNOT_M_S = 1852.0 / 3600.0
+from .. import speedcore
+from ..gnss import KNOT_M_S, utc_to_gps
+from .model import ACCEL_SENSITIVITY_MG, GYRO_SENSITIVITY_MDPS, ODR_TABLE_HZ, SimulatedDrive
 
 
 class PtyPort:
@@ -116,7 +114,7 @@ class WheelEvent:
     index: np.ndarray  # packet / status / receiver-status index
 
 
-def wheel_schedule(drive: Drive) -> WheelEvent:
+def wheel_schedule(drive: SimulatedDrive) -> WheelEvent:
     """Merge every node's packets (in send order, so each node's ``seq`` is right) and the receiver's status
     frames by arrival time. Lost packets stay in the schedule: the player encodes them (to advance ``seq``) and
     drops the bytes."""
@@ -153,12 +151,12 @@ def wheel_schedule(drive: Drive) -> WheelEvent:
     return WheelEvent(t[srt], kind[srt], node[srt], idx[srt])
 
 
-def _utc(drive: Drive, t: float) -> _dt.datetime:
+def _utc(drive: SimulatedDrive, t: float) -> _dt.datetime:
     ms = round(t * 1000.0)
     return drive.epoch_utc + _dt.timedelta(milliseconds=ms)
 
 
-def nmea_epoch(drive: Drive, k: int) -> list[bytes]:
+def nmea_epoch(drive: SimulatedDrive, k: int) -> list[bytes]:
     """RMC then GGA (receivers send RMC first in an epoch) for GPS epoch ``k``, with pynmeagps checksums."""
     from pynmeagps import GET, NMEAMessage
 
@@ -257,14 +255,11 @@ def _checksum(body: str) -> str:
     return f"{c:02X}"
 
 
-def vectornav_ins(drive: Drive, k: int, last_lat_lon: tuple[float, float]) -> bytes:
+def vectornav_ins(drive: SimulatedDrive, k: int, last_lat_lon: tuple[float, float]) -> bytes:
     """``$VNINS`` (INS solution, LLA) for GPS epoch ``k``: GPS time of week, week, status, yaw (degrees from
     north), pitch, roll, lat, lon, altitude (ellipsoid), NED velocity, uncertainties; 8-bit XOR checksum."""
     t = float(drive.gps_t[k])
-    gps_time = _utc(drive, t) + _dt.timedelta(seconds=GPS_UTC_LEAP_S)
-    since = gps_time - GPS_EPOCH
-    week = since.days // 7
-    tow = (since - _dt.timedelta(weeks=week)).total_seconds()
+    week, tow = utc_to_gps(_utc(drive, t).timestamp())
     j = min(int(np.searchsorted(drive.heading_t, t)), len(drive.heading_t) - 1)
     yaw_deg = math.degrees(math.pi / 2.0 - float(drive.heading_yaw_enu[j]))
     yaw_deg = (yaw_deg + 180.0) % 360.0 - 180.0
@@ -283,7 +278,7 @@ def vectornav_ins(drive: Drive, k: int, last_lat_lon: tuple[float, float]) -> by
     return f"${body}*{_checksum(body)}\r\n".encode("ascii")
 
 
-def gps_schedule(drive: Drive, gps_format: str) -> Iterator[tuple[float, bytes]]:
+def gps_schedule(drive: SimulatedDrive, gps_format: str) -> Iterator[tuple[float, bytes]]:
     """(drive time of sending, bytes) for the GPS port, in time order."""
     latency = float(drive.meta["models"]["gps"]["latency_s"])
     events: list[tuple[float, int, int]] = [(float(t) + latency, 0, k) for k, t in enumerate(drive.gps_t)]
@@ -327,9 +322,7 @@ class PlayStats:
 class WheelEncoder:
     """Turns the wheel schedule into frames with one `speedcore.FrameEncoder` per node."""
 
-    def __init__(self, drive: Drive) -> None:
-        from inertial_gateway import speedcore
-
+    def __init__(self, drive: SimulatedDrive) -> None:
         odr = round(drive.rate_hz)
         if odr not in ODR_TABLE_HZ:
             raise ValueError(f"--serial needs a rate from the ODR table {ODR_TABLE_HZ}, got {drive.rate_hz}")
@@ -390,7 +383,7 @@ def _write_json(path: Path, doc: dict[str, Any]) -> None:
 
 
 def play_drive(
-    drive: Drive,
+    drive: SimulatedDrive,
     ports_file: str | Path | None = None,
     gps_format: str = "nmea",
     duration_s: float | None = None,
