@@ -199,6 +199,28 @@ class RecordConfig:
 
 
 @dataclass(frozen=True)
+class OdometryConfig:
+    """The [odometry] section: where dead reckoning takes its heading from."""
+
+    # "auto": the wheels' in-plane yaw rates (docs/inplane.md) fused with the differential (v_R - v_L) / track
+    # when accelerometer data come in, else the differential; "inplane": always fuse the in-plane rates (a stream
+    # without accelerometer falls back to the differential); "differential": paper eq. 16 only
+    yaw_source: str = "auto"
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    """The [calibration] section: the vehicle's self-calibration, kept across runs in ``file``."""
+
+    file: str = ""  # JSON file loaded at start and saved atomically (empty: nothing kept); relative to the config
+    save_period_s: float = 60.0  # the daemon saves this often (and at shutdown)
+    # each estimate is applied once its 1-sigma is below its threshold
+    radius_sigma_max: float = 0.002  # relative, per wheel (0.2 %)
+    track_sigma_max_m: float = 0.02
+    compass_sigma_max_deg: float = 2.0
+
+
+@dataclass(frozen=True)
 class GatewayConfig:
     """All of gateway.toml: one field per section, [logging] level as ``log_level``; ``source`` names the file."""
 
@@ -209,6 +231,8 @@ class GatewayConfig:
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
     fusion: FusionConfig = field(default_factory=FusionConfig)
     record: RecordConfig = field(default_factory=RecordConfig)
+    odometry: OdometryConfig = field(default_factory=OdometryConfig)
+    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
     log_level: str = "info"
     source: str = "<defaults>"
 
@@ -278,6 +302,13 @@ _CHECKS: dict[str, dict[str, Check]] = {
         "calib_odom_noise_yaw_rad_rtm": _non_negative,
     },
     "record": {"chunk_s": _positive},
+    "odometry": {"yaw_source": _one_of("auto", "inplane", "differential")},
+    "calibration": {
+        "save_period_s": _in_range(1.0, 86_400.0),
+        "radius_sigma_max": _in_range(1e-5, 0.1),
+        "track_sigma_max_m": _in_range(1e-4, 1.0),
+        "compass_sigma_max_deg": _in_range(0.01, 90.0),
+    },
     "logging": {"level": _one_of("debug", "info", "warning", "error")},
 }
 
@@ -376,7 +407,7 @@ def load_vehicle(path: str | Path) -> VehicleConfig:
 
 def parse_gateway(doc: dict[str, Any], source: str = "<dict>") -> GatewayConfig:
     """Validate an already-parsed gateway document (the tables of gateway.toml)."""
-    known = {"vehicle", "wheels", "filter", "serial", "zenoh", "fusion", "record", "logging"}
+    known = {"vehicle", "wheels", "filter", "serial", "zenoh", "fusion", "record", "odometry", "calibration", "logging"}
     for section in doc:
         if section not in known:
             raise ConfigError(f"{source}: [{section}]: unknown section (known: {', '.join(sorted(known))})")
@@ -407,8 +438,20 @@ def parse_gateway(doc: dict[str, Any], source: str = "<dict>") -> GatewayConfig:
         zenoh=_zenoh(doc, source),
         fusion=_build(FusionConfig, doc.get("fusion", {}), "[fusion]", _CHECKS["fusion"], source),
         record=_build(RecordConfig, doc.get("record", {}), "[record]", _CHECKS["record"], source),
+        odometry=_build(OdometryConfig, doc.get("odometry", {}), "[odometry]", _CHECKS["odometry"], source),
+        calibration=_calibration(doc, source),
         log_level=level,
     )
+
+
+def _calibration(doc: dict[str, Any], source: str) -> CalibrationConfig:
+    """[calibration], with ``file`` made relative to the config file's folder."""
+    c: CalibrationConfig = _build(
+        CalibrationConfig, doc.get("calibration", {}), "[calibration]", _CHECKS["calibration"], source
+    )
+    if c.file and not Path(c.file).is_absolute() and not source.startswith("<"):
+        c = dataclasses.replace(c, file=str(Path(source).parent / c.file))
+    return c
 
 
 def _zenoh(doc: dict[str, Any], source: str) -> ZenohConfig:

@@ -89,6 +89,7 @@ def config_to_doc(cfg: GatewayConfig) -> dict[str, Any]:
         "zenoh": table(cfg.zenoh),
         "fusion": table(cfg.fusion),
         "record": table(cfg.record),
+        "odometry": table(cfg.odometry),
         "logging": {"level": cfg.log_level},
     }
 
