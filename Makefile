@@ -62,8 +62,9 @@ lint: develop
 	$(VENV)/bin/mypy python/inertial_gateway
 	$(PY) -m mypy.stubtest inertial_gateway.speedcore
 
+# make demo TLS=1: the daemon over mutual TLS with access control, certificates made in the demo's folder
 demo: deps develop
-	$(PY) -m inertial_gateway demo --duration $(DURATION)
+	$(PY) -m inertial_gateway demo --duration $(DURATION) $(if $(filter 1 yes true,$(TLS)),--tls)
 
 # the decoder's damage statistics (1M damaged frames: how often damage passes COBS + CRC-16) are a measurement,
 # kept beside its property tests as an ignored test and run here

@@ -5,7 +5,7 @@
 #ifndef IG_CONFIG_H
 #define IG_CONFIG_H
 
-#define FW_VERSION 1
+#define FW_VERSION 2 /* 2: GYRO_ACCEL packets (node), the receiver forwards them */
 
 /* ---- radio (both programs) ---- */
 #ifndef NRF_CHANNEL
@@ -42,8 +42,13 @@
 #ifndef IMU_ODR_HZ
 #define IMU_ODR_HZ 1660 /* LSM6DS33; the L3GD20H runs at its nearest rate (800 Hz max) */
 #endif
+/* Accelerometer (LSM6DS33 only; the L3GD20H has none and always sends GYRO packets):
+ *  0: none, GYRO packets of 4 gyro samples;
+ *  1: on every sample, IMU packets of 2 gyro + accel samples (use IMU_ODR_HZ <= 416 with two nodes);
+ *  2: on every third sample (FIFO decimation 3: 553 Hz at 1.66 kHz), GYRO_ACCEL packets of 3 gyro samples and the
+ *     accelerometer sample taken with the first (docs/protocol.md sections 1 and 4). */
 #ifndef WITH_ACCEL
-#define WITH_ACCEL 0 /* 1: IMU packets (2 samples of gyro + accel); use IMU_ODR_HZ <= 416 with two nodes */
+#define WITH_ACCEL 2
 #endif
 #ifndef ACCEL_FS_G
 #define ACCEL_FS_G 16

@@ -44,6 +44,26 @@ uint8_t proto_pack_imu(uint8_t *out, const proto_header_t *h, const int16_t samp
     return pack_samples(out, h, PKT_IMU, &samples[0][0], (uint8_t)(6u * n));
 }
 
+uint8_t proto_pack_gyro_accel(uint8_t *out, const proto_header_t *h, const int16_t gyro[][3], const int16_t accel[3],
+                              uint8_t n)
+{
+    int16_t words[3u + 3u * PKT_GYRO_ACCEL_MAX_SAMPLES];
+    uint8_t i, k;
+    if (n < 1 || n > PKT_GYRO_ACCEL_MAX_SAMPLES) {
+        return 0;
+    }
+    for (k = 0; k < 3; k++) {
+        words[k] = gyro[0][k];
+        words[3u + k] = accel[k];
+    }
+    for (i = 1; i < n; i++) {
+        for (k = 0; k < 3; k++) {
+            words[3u + 3u * i + k] = gyro[i][k];
+        }
+    }
+    return pack_samples(out, h, PKT_GYRO_ACCEL, words, (uint8_t)(3u + 3u * n));
+}
+
 uint8_t proto_pack_status(uint8_t *out, const proto_header_t *h, const proto_node_status_t *s)
 {
     proto_header_t hh = *h;
@@ -88,8 +108,11 @@ uint8_t proto_packet_check(const uint8_t *pkt, uint8_t len)
             return PKT_ERR_LENGTH;
         }
         break;
-    default:
-        return PKT_ERR_TYPE;
+    default: /* PKT_GYRO_ACCEL: 6 bytes of accelerometer, then 1..3 gyro samples */
+        if (body < 12u || body % 6u != 0) {
+            return PKT_ERR_LENGTH;
+        }
+        break;
     }
     if ((pkt[7] & 0x07u) > GYRO_FS_2000) {
         return PKT_ERR_GYRO_FS;

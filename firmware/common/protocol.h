@@ -16,11 +16,13 @@
 #define PKT_GYRO 0u
 #define PKT_IMU 1u
 #define PKT_STATUS 2u
+#define PKT_GYRO_ACCEL 3u /* added in firmware 2; the last free type code (docs/protocol.md section 5) */
 
 #define PKT_HDR_LEN 8u
 #define PKT_MAX_LEN 32u                   /* nRF24L01 payload limit */
 #define PKT_GYRO_MAX_SAMPLES 4u           /* 8 + 6 * 4 = 32 */
 #define PKT_IMU_MAX_SAMPLES 2u            /* 8 + 12 * 2 = 32 */
+#define PKT_GYRO_ACCEL_MAX_SAMPLES 3u     /* 8 + 12 + 6 * 2 = 32: sample 0 with the accelerometer, then gyro only */
 #define PKT_STATUS_LEN (PKT_HDR_LEN + 11u) /* 19 */
 
 /* Serial frame types. */
@@ -56,11 +58,11 @@
 #define PKT_OK 0u
 #define PKT_ERR_LENGTH 1u
 #define PKT_ERR_VERSION 2u
-#define PKT_ERR_TYPE 3u
+#define PKT_ERR_TYPE 3u /* no longer produced: all four type codes are defined (kept for the numbering) */
 #define PKT_ERR_GYRO_FS 4u
 
 typedef struct {
-    uint8_t type;  /* PKT_GYRO, PKT_IMU, PKT_STATUS */
+    uint8_t type;  /* PKT_GYRO, PKT_IMU, PKT_STATUS, PKT_GYRO_ACCEL */
     uint8_t node;  /* 0 = left, 1 = right, up to 15 */
     uint16_t seq;  /* per-node packet counter */
     uint32_t t_us; /* node micros() of the first sample (status: time of sending) */
@@ -99,6 +101,11 @@ uint8_t proto_pack_gyro(uint8_t *out, const proto_header_t *h, const int16_t sam
 
 /* IMU packet with n = 1..2 samples of (gx, gy, gz, ax, ay, az); returns 8 + 12n, or 0. */
 uint8_t proto_pack_imu(uint8_t *out, const proto_header_t *h, const int16_t samples[][6], uint8_t n);
+
+/* GYRO_ACCEL packet with n = 1..3 gyro samples (gx, gy, gz) and one accelerometer sample (ax, ay, az) taken with
+ * gyro sample 0: payload gx0 gy0 gz0 ax0 ay0 az0 gx1 gy1 gz1 ...; returns 8 + 6 + 6n, or 0 if n is out of range. */
+uint8_t proto_pack_gyro_accel(uint8_t *out, const proto_header_t *h, const int16_t gyro[][3], const int16_t accel[3],
+                              uint8_t n);
 
 /* STATUS packet; returns 19. */
 uint8_t proto_pack_status(uint8_t *out, const proto_header_t *h, const proto_node_status_t *s);

@@ -76,9 +76,11 @@ static uint8_t configure_lsm6(imu_t *imu, uint16_t fs_dps, uint16_t odr_hz, uint
     else if (accel_fs_g <= 8) { xl_reg = 0xCu; xl_code = ACCEL_FS_8G; }
     else { xl_reg = 0x4u; xl_code = ACCEL_FS_16G; }
 
-    imu->accel = accel ? 1u : 0u;
-    words = imu->accel ? 6u : 3u;
-    imu->words_per_set = words;
+    imu->accel = accel <= IMU_ACCEL_DEC3 ? accel : IMU_ACCEL_DEC3;
+    words = imu->accel == IMU_ACCEL_DEC3 ? 12u : (imu->accel ? 6u : 3u);
+    imu->pattern_words = words;
+    imu->pattern_sets = imu->accel == IMU_ACCEL_DEC3 ? 3u : 1u;
+    imu->verify = 0;
     imu->odr_hz = odr_hz;
     imu->cfg = proto_cfg(fs_code, xl_code, imu_odr_code(odr_hz));
 
@@ -87,12 +89,15 @@ static uint8_t configure_lsm6(imu_t *imu, uint16_t fs_dps, uint16_t odr_hz, uint
     err |= write_reg(imu, LSM6_CTRL3_C, LSM6_CTRL3_BDU | LSM6_CTRL3_IF_INC);
     err |= write_reg(imu, LSM6_FIFO_CTRL5, LSM6_FIFO_MODE_BYPASS); /* empties the FIFO */
     err |= write_reg(imu, LSM6_CTRL2_G, (uint8_t)((odr_reg << 4) | fs_reg));
+    /* The accelerometer at the gyro rate (the FIFO ODR must not exceed either sensor's), decimated in the FIFO. */
     err |= write_reg(imu, LSM6_CTRL1_XL, imu->accel ? (uint8_t)((odr_reg << 4) | xl_reg) : 0u);
-    /* Watermark at one packet's worth of words (FIFO_STATUS2.FTH, also routable to INT1). */
-    err |= write_reg(imu, LSM6_FIFO_CTRL1, (uint8_t)(imu->accel ? 2u * words : 4u * words));
+    /* Watermark at one packet's worth of words, 12 in every mode (FIFO_STATUS2.FTH, also routable to INT1). */
+    err |= write_reg(imu, LSM6_FIFO_CTRL1, (uint8_t)(imu->accel ? 12u : 4u * words));
     err |= write_reg(imu, LSM6_FIFO_CTRL2, 0x00u);
-    /* DEC_FIFO_GYRO = 001 (no decimation), DEC_FIFO_XL = 001 if the accelerometer is wanted, else 000. */
-    err |= write_reg(imu, LSM6_FIFO_CTRL3, (uint8_t)((1u << 3) | (imu->accel ? 1u : 0u)));
+    /* DEC_FIFO_GYRO = 001 (no decimation); DEC_FIFO_XL = 000 (not in the FIFO), 001 (every sample) or 011 (every
+     * third). */
+    err |= write_reg(imu, LSM6_FIFO_CTRL3,
+                     (uint8_t)((1u << 3) | (imu->accel == IMU_ACCEL_DEC3 ? 3u : (imu->accel ? 1u : 0u))));
     err |= write_reg(imu, LSM6_FIFO_CTRL4, 0x00u);
     hal_delay_ms(80); /* gyro turn-on time: let the first, unsettled samples pass before the FIFO starts */
     err |= write_reg(imu, LSM6_FIFO_CTRL5, (uint8_t)((odr_reg << 3) | LSM6_FIFO_MODE_CONTINUOUS));
@@ -111,8 +116,10 @@ static uint8_t configure_l3g(imu_t *imu, uint16_t fs_dps, uint16_t odr_hz)
     if (fs_dps <= 245) { fs_reg = 0x00u; fs_code = GYRO_FS_245; }
     else if (fs_dps <= 500) { fs_reg = 0x10u; fs_code = GYRO_FS_500; }
     else { fs_reg = 0x20u; fs_code = GYRO_FS_2000; }
-    imu->accel = 0;
-    imu->words_per_set = 3;
+    imu->accel = IMU_ACCEL_OFF;
+    imu->pattern_words = 3;
+    imu->pattern_sets = 1;
+    imu->verify = 0;
     imu->odr_hz = odr_hz;
     imu->cfg = proto_cfg(fs_code, 0, imu_odr_code(odr_hz));
 
@@ -142,6 +149,7 @@ uint8_t imu_fifo_status(imu_t *imu, imu_fifo_t *st)
 {
     st->sets = 0;
     st->overrun = 0;
+    st->near_full = 0;
     /* The level is latched as the first status byte shifts out; every later byte takes 9 SCL periods. */
     st->tail_us = IMU_I2C_BYTE_US * 4u;
     if (imu->who == IMU_WHO_LSM6DS33) {
@@ -156,12 +164,12 @@ uint8_t imu_fifo_status(imu_t *imu, imu_fifo_t *st)
             words = LSM6_FIFO_WORDS;
         }
         st->overrun = (s[1] & LSM6_ST2_OVER_RUN) ? 1u : 0u;
-        /* FIFO_PATTERN: which word of the set (gx gy gz [ax ay az]) comes out next. It is 0 unless an overrun
-         * overwrote part of a set; then drop words up to the next set boundary. */
+        /* FIFO_PATTERN: which word of the pattern comes out next. It is 0 unless an overrun overwrote part of a
+         * pattern; then drop words up to the next pattern boundary. */
         pattern = (uint16_t)(s[2] | ((uint16_t)(s[3] & 0x03u) << 8));
-        if (pattern != 0 && pattern < imu->words_per_set) {
-            uint8_t skip = (uint8_t)(imu->words_per_set - pattern);
-            uint8_t junk[12];
+        if (pattern != 0 && pattern < imu->pattern_words) {
+            uint8_t skip = (uint8_t)(imu->pattern_words - pattern);
+            uint8_t junk[24];
             if (words < skip) {
                 return 0;
             }
@@ -172,7 +180,16 @@ uint8_t imu_fifo_status(imu_t *imu, imu_fifo_t *st)
             st->overrun = 1;
             st->tail_us = (uint16_t)(st->tail_us + IMU_I2C_BYTE_US * (4u + 2u * skip));
         }
-        st->sets = (uint16_t)(words / imu->words_per_set);
+        /* A full FIFO overwrites whole data sets (3 words): harmless for gyro-only patterns, but with the
+         * accelerometer in the pattern an overwrite between this read and the data read misaligns it. */
+        st->near_full = (uint8_t)(words + IMU_VERIFY_WORDS >= LSM6_FIFO_WORDS);
+        imu->verify = (uint8_t)(imu->pattern_words > 3u && st->near_full);
+        st->sets = (uint16_t)(words / imu->pattern_words * imu->pattern_sets);
+        if (imu->accel == IMU_ACCEL_DEC3) {
+            /* a started pattern: gx gy gz ax ay az (6 words) is its first gyro sample, 9 words the second */
+            uint8_t rest = (uint8_t)(words % imu->pattern_words);
+            st->sets = (uint16_t)(st->sets + (rest >= 9u ? 2u : (rest >= 6u ? 1u : 0u)));
+        }
         return 0;
     }
     if (imu->who == IMU_WHO_L3GD20H) {
@@ -197,13 +214,26 @@ uint8_t imu_fifo_status(imu_t *imu, imu_fifo_t *st)
 
 uint8_t imu_fifo_read(imu_t *imu, uint8_t *out, uint8_t nsets)
 {
-    uint8_t bytes = (uint8_t)(nsets * imu->words_per_set * 2u);
-    if (bytes == 0 || bytes > PKT_MAX_LEN) {
+    uint16_t bytes = (uint16_t)(nsets / imu->pattern_sets * imu->pattern_words * 2u);
+    if (bytes == 0 || bytes > PKT_MAX_LEN || nsets % imu->pattern_sets != 0) {
         return 1;
     }
     if (imu->who == IMU_WHO_LSM6DS33) {
         /* With IF_INC the address rolls back from FIFO_DATA_OUT_H to FIFO_DATA_OUT_L: one burst reads them all. */
-        return read_regs(imu, LSM6_FIFO_DATA_OUT_L, out, bytes);
+        uint8_t p[2];
+        if (read_regs(imu, LSM6_FIFO_DATA_OUT_L, out, (uint8_t)bytes)) {
+            return 1;
+        }
+        if (imu->verify) {
+            /* whole patterns were read from a pattern start: the next word must start a pattern again */
+            if (read_regs(imu, LSM6_FIFO_STATUS3, p, 2)) {
+                return 1;
+            }
+            if ((p[0] | ((uint16_t)(p[1] & 0x03u) << 8)) != 0) {
+                return 2;
+            }
+        }
+        return 0;
     }
     if (imu->who == IMU_WHO_L3GD20H) {
         /* One 6-byte auto-increment read (OUT_X_L..OUT_Z_H) per FIFO level. */

@@ -199,7 +199,9 @@ static void sensor_service(node_t *n)
 {
     imu_fifo_t st;
     uint8_t batch;
+    uint8_t type;
     uint8_t bytes;
+    uint8_t r;
     /* The FIFO level is read on every pass, even when the radio queue is full and the samples have to wait in
      * the sensor FIFO: each read narrows down when the newest sample arrived. */
     if (imu_fifo_status(&n->imu, &st)) {
@@ -217,19 +219,37 @@ static void sensor_service(node_t *n)
         }
         ts_reset(&n->ts);
     }
-    n->overrun_seen = st.overrun;
+    /* The episode lasts while the FIFO stays (nearly) full: realigning a pattern clears OVER_RUN for a moment. */
+    n->overrun_seen = (uint8_t)(st.overrun || (n->overrun_seen && st.near_full));
     ts_poll(&n->ts, hal_micros() - st.tail_us, st.sets);
-    batch = n->imu.accel ? PKT_IMU_MAX_SAMPLES : PKT_GYRO_MAX_SAMPLES;
-    bytes = (uint8_t)(batch * n->imu.words_per_set * 2u);
+    /* One packet per 24-byte FIFO burst: 4 gyro samples (GYRO), 2 gyro + accelerometer samples (IMU), or one
+     * decimation-3 pattern, 3 gyro samples and the accelerometer sample of the first (GYRO_ACCEL). */
+    if (n->imu.accel == IMU_ACCEL_DEC3) {
+        batch = PKT_GYRO_ACCEL_MAX_SAMPLES;
+        type = PKT_GYRO_ACCEL;
+    } else if (n->imu.accel) {
+        batch = PKT_IMU_MAX_SAMPLES;
+        type = PKT_IMU;
+    } else {
+        batch = PKT_GYRO_MAX_SAMPLES;
+        type = PKT_GYRO;
+    }
+    bytes = (uint8_t)(batch / n->imu.pattern_sets * n->imu.pattern_words * 2u);
     while (st.sets >= batch) {
         uint8_t *slot = q_slot(n);
         proto_header_t h;
         if (!slot) {
             break;
         }
-        make_header(n, &h, n->imu.accel ? PKT_IMU : PKT_GYRO, ts_take(&n->ts));
+        make_header(n, &h, type, ts_take(&n->ts));
         proto_pack_header(slot, &h);
-        if (imu_fifo_read(&n->imu, slot + PKT_HDR_LEN, batch)) {
+        r = imu_fifo_read(&n->imu, slot + PKT_HDR_LEN, batch);
+        if (r) {
+            if (r == 2) {
+                /* a full FIFO overwrote its oldest data set under the read: those samples are lost (the next
+                 * status read realigns to a pattern) */
+                n->status.fifo_overflows++;
+            }
             n->seq--; /* nothing was queued */
             ts_reset(&n->ts);
             break;

@@ -1,6 +1,6 @@
 /*
  * Wheel node application logic, portable over hal.h (the AVR main loop and the host tests both drive it):
- * gyro FIFO -> GYRO/IMU packets with the back-computed time of their first sample -> nRF24L01 (one packet in
+ * gyro FIFO -> GYRO/IMU/GYRO_ACCEL packets with the back-computed time of their first sample -> nRF24L01 (one packet in
  * flight, a small queue), STATUS at boot and every second.
  */
 #ifndef IG_NODE_H
@@ -75,7 +75,7 @@ typedef struct {
     uint8_t node_id;
     uint16_t gyro_fs_dps;
     uint16_t odr_hz;
-    uint8_t accel;
+    uint8_t accel; /* IMU_ACCEL_* (config.h WITH_ACCEL) */
     uint8_t accel_fs_g;
     uint16_t reset_count;
     uint8_t reset_cause;

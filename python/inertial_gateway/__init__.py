@@ -10,7 +10,9 @@ Core and estimation (pure: no threads, sockets or files)
     `timesync`      node clocks onto host time
     `gnss`          NMEA / VectorNav parsing, GPS time, UTM projection
     `messages`      the key space, payload dataclasses and schemas, the one JSON encoder
+    `security`      certificates (make, check) and the Zenoh TLS / access-control settings they feed
     `fusion`        GTSAM: the online fixed-lag smoother, the paper's batch graph, calibration
+    `calibration`   the vehicle's self-calibration from GPS (radius, relative scale, track, compass), kept in a file
     `core`          `GatewayCore`: the daemon's whole computation as a pure function of its inputs
 Formats and offline work
     `interchange`   the drive CSV layout (read and write)
@@ -22,6 +24,8 @@ Runtime
     `diagnostics`   rate meters, process metrics, structured logging
     `zenoh_io`      the daemon's Zenoh session and publishers; the one Zenoh config builder
     `client`        a typed client of the gateway's Zenoh outputs
+    `ros2`          rmw_zenoh-compatible ROS 2 topics on the daemon's Zenoh session (CDR by rosbags)
+    `foxglove`      the live Foxglove WebSocket server and the Foxglove channels of recordings
     `daemon`        threads, serial ports, Zenoh, recorder around `core`
 Commands
     `commands`      one module per subcommand; `cli` the entry point (``inertial-gateway``, ``python -m inertial_gateway``)

@@ -10,6 +10,14 @@
 Messages are the frozen dataclasses of `messages` (`WheelSpeed`, `Odometry`, `Pose`, `GpsFix`, `HeadingMsg`,
 `Diagnostics`), re-exported here, parsed from the JSON payloads described in docs/zenoh-payloads.md.
 
+Over mutual TLS (docs/security.md), with the files `inertial-gateway certs init` made:
+
+    from inertial_gateway.client import GatewayClient, TlsFiles
+
+    tls = TlsFiles(ca="pki/ca.pem", cert="pki/viewer.pem", key="pki/viewer.key")
+    with GatewayClient(connect="tls/car.local:7447", prefix="vehicle/car", tls=tls) as c:
+        print(c.state())
+
 Zenoh is imported only when a client is created, so the message types can be used without it.
 """
 
@@ -39,6 +47,7 @@ from .messages import (
     parse_payload,
     to_payload,
 )
+from .security import TlsFiles
 
 __all__ = [
     "MESSAGE_TYPES",
@@ -51,6 +60,7 @@ __all__ = [
     "PayloadError",
     "Pose",
     "Subscription",
+    "TlsFiles",
     "WheelSpeed",
     "json_schema",
     "make_zenoh_config",
@@ -67,9 +77,12 @@ def make_zenoh_config(
     mode: str = "peer",
     multicast_scouting: bool | None = None,
     config_file: str | None = None,
+    tls: TlsFiles | None = None,
 ) -> Any:
     """A `zenoh.Config` for a client session (`zenoh_io.zenoh_config`). Multicast scouting defaults to on only when
-    no endpoint is given; a peer that connects listens nowhere unless ``listen`` is given."""
+    no endpoint is given; a peer that connects listens nowhere unless ``listen`` is given. ``tls``: the CA that
+    verifies the gateway and this client's certificate and key (mTLS; with ``cert``/``key`` empty, the gateway is
+    verified but no certificate is presented); a ``tls/`` listen endpoint uses the same certificate."""
     from .zenoh_io import zenoh_config
 
     connect_list = [connect] if isinstance(connect, str) else list(connect or [])
@@ -82,6 +95,8 @@ def make_zenoh_config(
         listen=listen_list if listen_list or (connect_list and mode == "peer") else None,
         multicast_scouting=bool(multicast_scouting),
         config_file=config_file,
+        tls=tls,
+        tls_listen=tls is not None and any(e.startswith(("tls/", "quic/")) for e in listen_list),
     )
 
 
@@ -152,7 +167,8 @@ class GatewayClient:
 
     ``connect``: endpoint(s) of the gateway (e.g. ``tcp/car:7447``); without it the session discovers peers by
     multicast scouting. ``mode`` is a Zenoh mode ("peer" keeps retrying the connection, "client" fails at once if
-    the gateway is not reachable). ``session`` reuses an open `zenoh.Session` instead (not closed by `close`).
+    the gateway is not reachable). ``tls``: `TlsFiles` for a ``tls/`` endpoint (the CA, this client's certificate
+    and key). ``session`` reuses an open `zenoh.Session` instead (not closed by `close`).
     """
 
     def __init__(
@@ -164,13 +180,14 @@ class GatewayClient:
         multicast_scouting: bool | None = None,
         config_file: str | None = None,
         session: Any = None,
+        tls: TlsFiles | None = None,
     ) -> None:
         self.prefix = prefix.strip("/")
         self._own = session is None
         if session is None:
             import zenoh
 
-            session = zenoh.open(make_zenoh_config(connect, listen, mode, multicast_scouting, config_file))
+            session = zenoh.open(make_zenoh_config(connect, listen, mode, multicast_scouting, config_file, tls))
         self.session = session
         self._subs: list[Subscription] = []
         self._lock = threading.Lock()

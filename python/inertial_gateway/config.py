@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import tomllib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -129,13 +130,41 @@ class SerialPortConfig:
 
 
 @dataclass(frozen=True)
+class ZenohTlsConfig:
+    """The [zenoh.tls] section: Zenoh's TLS link (paths absolute, resolved against the config file's folder)."""
+
+    ca: str = ""  # the CA certificate that signs every party (PEM)
+    cert: str = ""  # this gateway's certificate (PEM; its common name is what others' access control sees)
+    key: str = ""  # its private key (PEM, unencrypted)
+    client_auth: bool = True  # mTLS: a peer without a certificate signed by `ca` is refused
+
+    @property
+    def enabled(self) -> bool:
+        """True when the three files are given (the loader requires all three once [zenoh.tls] is there)."""
+        return bool(self.ca and self.cert and self.key)
+
+
+@dataclass(frozen=True)
+class ZenohAccessConfig:
+    """The [zenoh.access] section: Zenoh's access control by certificate common name (needs [zenoh.tls])."""
+
+    enabled: bool = True  # with [zenoh.tls]: default deny, the rights below under the prefix only
+    readers: tuple[str, ...] = ()  # common names that may subscribe, query and see liveliness under the prefix
+    writers: tuple[str, ...] = ()  # common names that may also put and delete there
+
+
+@dataclass(frozen=True)
 class ZenohConfig:
-    """The [zenoh] section: session, key prefix and publication rates."""
+    """The [zenoh] section: session, key prefix and publication rates; [zenoh.tls] and [zenoh.access]."""
 
     prefix: str = ""  # empty: "vehicle/<vehicle.name>"
     mode: str = "peer"
-    listen: tuple[str, ...] = ("tcp/0.0.0.0:7447",)
+    # without [zenoh.tls], loopback only; a plain endpoint another machine can reach needs allow_insecure
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
     connect: tuple[str, ...] = ()
+    allow_insecure: bool = False  # allow plain tcp/udp/ws listen endpoints off loopback (a warning each start)
+    tls: ZenohTlsConfig = field(default_factory=ZenohTlsConfig)  # [zenoh.tls]; no files: no TLS
+    access: ZenohAccessConfig = field(default_factory=ZenohAccessConfig)  # [zenoh.access]; applies with tls
     multicast_scouting: bool = True
     # a Zenoh JSON5 config file; the keys above override it where they differ from their defaults
     config_file: str = ""
@@ -221,6 +250,34 @@ class CalibrationConfig:
 
 
 @dataclass(frozen=True)
+class Ros2Config:
+    """The [ros2] section: the daemon as a ROS 2 node over rmw_zenoh's key space (docs/ros2.md)."""
+
+    enabled: bool = False
+    domain_id: int = 0  # ROS_DOMAIN_ID: the first chunk of every key expression
+    namespace: str = ""  # "" or "/name[/name]": the node's namespace (relative topic names go under it)
+    node_name: str = "inertial_gateway"
+    map_frame: str = "map"  # UTM of the zone chosen at the first fix (the fused pose's frame)
+    odom_frame: str = "odom"  # dead reckoning's frame
+    base_frame: str = "base_link"  # the vehicle: mid-point of the rear axle
+    odom_topic: str = "odom"  # relative names go under the namespace, "/..." are absolute
+    filtered_topic: str = "odometry/filtered"
+    gps_topic: str = "gps/fix"
+    left_twist_topic: str = "wheels/left/twist"
+    right_twist_topic: str = "wheels/right/twist"
+    tf: bool = True  # publish /tf (map -> odom -> base_link) and /tf_static (base_link -> wheels)
+    gps_uere_m: float = 3.0  # NavSatFix covariance: sigma = HDOP x this (m)
+
+
+@dataclass(frozen=True)
+class FoxgloveConfig:
+    """The [foxglove] section: the live Foxglove WebSocket server and Foxglove channels in recordings."""
+
+    listen: str = ""  # "host:port" (e.g. "127.0.0.1:8765") starts the live server; "" = off
+    record: bool = True  # recordings get Foxglove-schema channels (LocationFix, PoseInFrame, FrameTransforms)
+
+
+@dataclass(frozen=True)
 class GatewayConfig:
     """All of gateway.toml: one field per section, [logging] level as ``log_level``; ``source`` names the file."""
 
@@ -233,8 +290,31 @@ class GatewayConfig:
     record: RecordConfig = field(default_factory=RecordConfig)
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
+    ros2: Ros2Config = field(default_factory=Ros2Config)
+    foxglove: FoxgloveConfig = field(default_factory=FoxgloveConfig)
     log_level: str = "info"
     source: str = "<defaults>"
+
+
+_ROS_TOKEN = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
+
+
+def _ros_name_problem(v: Any, namespace: bool = False, frame: bool = False) -> str | None:
+    """A ROS 2 topic name (relative or absolute), a namespace ("" or absolute) or a tf frame id (one token)."""
+    what = "a tf frame id" if frame else ("a namespace ('' or '/name[/name]')" if namespace else "a ROS topic name")
+    if namespace and v == "":
+        return None
+    parts = v[1:].split("/") if v.startswith("/") and not frame else v.split("/")
+    if (namespace and not v.startswith("/")) or not v or not all(_ROS_TOKEN.fullmatch(p) for p in parts):
+        return f"must be {what} (tokens of [A-Za-z0-9_] between '/', not starting with a digit), got {v!r}"
+    return None
+
+
+def _host_port_problem(v: Any) -> str | None:
+    host, _, port = v.rpartition(":")
+    if not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+        return f"must be 'host:port' with a port 0..65535 (e.g. '127.0.0.1:8765'), got {v!r}"
+    return None
 
 
 # Per-key checks; keys not listed only get a type check against the dataclass default.
@@ -309,6 +389,21 @@ _CHECKS: dict[str, dict[str, Check]] = {
         "track_sigma_max_m": _in_range(1e-4, 1.0),
         "compass_sigma_max_deg": _in_range(0.01, 90.0),
     },
+    "ros2": {
+        "domain_id": _in_range(0, 232),
+        "namespace": lambda v: _ros_name_problem(v, namespace=True),
+        "node_name": lambda v: None if _ROS_TOKEN.fullmatch(v) else f"must be a ROS node name, got {v!r}",
+        "map_frame": lambda v: _ros_name_problem(v, frame=True),
+        "odom_frame": lambda v: _ros_name_problem(v, frame=True),
+        "base_frame": lambda v: _ros_name_problem(v, frame=True),
+        "odom_topic": _ros_name_problem,
+        "filtered_topic": _ros_name_problem,
+        "gps_topic": _ros_name_problem,
+        "left_twist_topic": _ros_name_problem,
+        "right_twist_topic": _ros_name_problem,
+        "gps_uere_m": _positive,
+    },
+    "foxglove": {"listen": lambda v: None if not v else _host_port_problem(v)},
     "logging": {"level": _one_of("debug", "info", "warning", "error")},
 }
 
@@ -408,6 +503,7 @@ def load_vehicle(path: str | Path) -> VehicleConfig:
 def parse_gateway(doc: dict[str, Any], source: str = "<dict>") -> GatewayConfig:
     """Validate an already-parsed gateway document (the tables of gateway.toml)."""
     known = {"vehicle", "wheels", "filter", "serial", "zenoh", "fusion", "record", "odometry", "calibration", "logging"}
+    known |= {"ros2", "foxglove"}
     for section in doc:
         if section not in known:
             raise ConfigError(f"{source}: [{section}]: unknown section (known: {', '.join(sorted(known))})")
@@ -440,6 +536,8 @@ def parse_gateway(doc: dict[str, Any], source: str = "<dict>") -> GatewayConfig:
         record=_build(RecordConfig, doc.get("record", {}), "[record]", _CHECKS["record"], source),
         odometry=_build(OdometryConfig, doc.get("odometry", {}), "[odometry]", _CHECKS["odometry"], source),
         calibration=_calibration(doc, source),
+        ros2=_build(Ros2Config, doc.get("ros2", {}), "[ros2]", _CHECKS["ros2"], source),
+        foxglove=_build(FoxgloveConfig, doc.get("foxglove", {}), "[foxglove]", _CHECKS["foxglove"], source),
         log_level=level,
     )
 
@@ -454,12 +552,81 @@ def _calibration(doc: dict[str, Any], source: str) -> CalibrationConfig:
     return c
 
 
+def _zenoh_tls(table: Any, source: str) -> ZenohTlsConfig:
+    """[zenoh.tls]: ca, cert and key given, readable, valid now, the cert signed by the CA, the key the cert's."""
+    from .security import check_tls_files
+
+    t: ZenohTlsConfig = _build(ZenohTlsConfig, table, "[zenoh.tls]", {}, source)
+    here = Path(source).resolve().parent if not source.startswith("<") else None
+    paths = {}
+    for key in ("ca", "cert", "key"):
+        value = getattr(t, key)
+        if not value:
+            raise ConfigError(f"{source}: [zenoh.tls] {key}: missing (TLS needs ca, cert and key files)")
+        path = Path(value).expanduser()
+        paths[key] = str(path if path.is_absolute() or here is None else here / path)
+    problem = check_tls_files(paths["ca"], paths["cert"], paths["key"])
+    if problem:
+        which, text = problem
+        raise ConfigError(f"{source}: [zenoh.tls] {which}: {paths[which]}: {text}")
+    return dataclasses.replace(t, ca=paths["ca"], cert=paths["cert"], key=paths["key"])
+
+
+def _zenoh_access(table: Any, source: str) -> ZenohAccessConfig:
+    """[zenoh.access]: lists of certificate common names, each a non-empty string."""
+    a: ZenohAccessConfig = _build(ZenohAccessConfig, table, "[zenoh.access]", {}, source)
+    for key in ("readers", "writers"):
+        for name in getattr(a, key):
+            if not name.strip() or name != name.strip():
+                raise ConfigError(f"{source}: [zenoh.access] {key}: {name!r} is not a certificate common name")
+    return a
+
+
 def _zenoh(doc: dict[str, Any], source: str) -> ZenohConfig:
-    z: ZenohConfig = _build(ZenohConfig, doc.get("zenoh", {}), "[zenoh]", _CHECKS["zenoh"], source)
+    """[zenoh] with [zenoh.tls] and [zenoh.access]; a plain endpoint off loopback needs allow_insecure."""
+    table = doc.get("zenoh", {})
+    if not isinstance(table, dict):
+        raise ConfigError(f"{source}: [zenoh]: must be a table, got {table!r}")
+    table = dict(table)
+    tls_table, access_table = table.pop("tls", None), table.pop("access", None)
+    z: ZenohConfig = _build(ZenohConfig, table, "[zenoh]", _CHECKS["zenoh"], source)
     if z.mode == "client" and not z.connect and not z.multicast_scouting and not z.config_file:
         raise ConfigError(f"{source}: [zenoh] connect: mode 'client' without multicast scouting needs an endpoint "
                           "to connect to (a router)")
+    tls = _zenoh_tls(tls_table, source) if tls_table is not None else z.tls
+    access = _zenoh_access(access_table, source) if access_table is not None else z.access
+    if access_table is not None and not tls.enabled and access.enabled:
+        raise ConfigError(f"{source}: [zenoh.access]: needs [zenoh.tls] (its subjects are certificate common names)")
+    if tls.enabled and access.enabled and not tls.client_auth:
+        raise ConfigError(f"{source}: [zenoh.tls] client_auth: access control needs it true (without client "
+                          "certificates no peer has a common name); or set [zenoh.access] enabled = false")
+    z = dataclasses.replace(z, tls=tls, access=access)
+    # a recording's config (recording.mcap) describes a past run and holds no [zenoh.tls]: not checked here, but
+    # by `replay --publish` before it opens a session
+    problem = None if source.endswith(RECORDED_CONFIG_SUFFIX) else zenoh_exposure_problem(z)
+    if problem:
+        raise ConfigError(f"{source}: {problem}")
     return z
+
+
+RECORDED_CONFIG_SUFFIX = "(recorded config)"
+
+
+def zenoh_exposure_problem(z: ZenohConfig) -> str | None:
+    """Why this [zenoh] section must not be run, or None: a tls/quic endpoint without [zenoh.tls], or a plain
+    (tcp, udp, ws) listen endpoint off loopback without ``allow_insecure`` (the message starts with the key)."""
+    from .security import TLS_PROTOCOLS, insecure_endpoints
+
+    if not z.tls.enabled and not z.config_file:
+        for key in ("listen", "connect"):
+            needs = [e for e in getattr(z, key) if e.split("/", 1)[0] in TLS_PROTOCOLS]
+            if needs:
+                return f"[zenoh] {key}: {needs[0]!r} needs [zenoh.tls] (ca, cert, key)"
+    open_plain = insecure_endpoints(z.listen)
+    if open_plain and not z.allow_insecure:
+        return (f"[zenoh] listen: {open_plain[0]!r} accepts unauthenticated plain links from other machines: "
+                "listen on tls/ with [zenoh.tls], or on loopback (tcp/127.0.0.1:7447), or set allow_insecure = true")
+    return None
 
 
 def load_gateway(path: str | Path) -> GatewayConfig:

@@ -10,11 +10,13 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import deque
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
+from . import calibration as calib
 from .config import WHEEL_NAMES, GatewayConfig
 from .diagnostics import RateMeter
 from .messages import finite_float, json_safe
@@ -57,21 +59,33 @@ class GatewayCore:
     Each method returns the outputs to publish.
     """
 
-    def __init__(self, cfg: GatewayConfig) -> None:
+    def __init__(self, cfg: GatewayConfig, calibration: calib.Calibration | None = None) -> None:
+        """``calibration``: what the calibration file held at start (`calibration.load`; the daemon reads the file,
+        replay takes it from the recording); its estimates below the thresholds of ``cfg.calibration`` are applied
+        to the vehicle, the rest of this run's estimation starts from it (`calibration_now`)."""
         # imported here so that `check-config` does not load GTSAM
         from . import fusion, gnss, pipeline, speedcore
 
         self.cfg = cfg
+        self.calibration_prior = calibration or calib.Calibration.for_vehicle(cfg.vehicle)
+        self.vehicle, self.calibration_applied = calib.apply(cfg.vehicle, self.calibration_prior, cfg.calibration)
+        self.compass_offset_rad = calib.compass_offset_applied(self.calibration_prior, cfg.calibration)
+        self.speed_scale = calib.SpeedScale()  # eq. C1 over this run, relative to the radii in use
+        self.compass_cal = calib.CompassOffset()  # eq. C4 over this run
+        self._course_from: tuple[float, float] | None = None  # the fix the next course is measured from
+        self._distance_m = 0.0  # driven this run (the odometry's wheel distances)
+        self._recent_speeds: deque[tuple[float, float | None, float | None]] = deque(maxlen=400)  # t, v_l, v_r
+        self._speed_fixes: deque[tuple[float, float]] = deque(maxlen=50)  # Doppler speeds waiting for the wheels
         self._gnss = gnss
         self.gps_parser = gnss.GnssParser(cfg.gps_serial.format if cfg.gps_serial.format != "frames" else "nmea")
         self.utm = gnss.UtmProjector()
-        self.odometry = pipeline.OdometryEstimator(cfg.vehicle, cfg.filter)
+        self.odometry = pipeline.OdometryEstimator(self.vehicle, cfg.filter, yaw_source=cfg.odometry.yaw_source)
         # the whole wheel path per chunk; it feeds the pipeline's core, which self.odometry keeps anchoring
         # (set_origin) and reporting (diagnostics)
         self.stream = speedcore.WheelStream(
             self.odometry.core, cfg.vehicle.left.node, cfg.vehicle.right.node, cfg.zenoh.publish_batch_s
         )
-        self.fusion = fusion.OnlineFusion(cfg.fusion, cfg.vehicle.track_width_m)
+        self.fusion = fusion.OnlineFusion(cfg.fusion, self.vehicle.track_width_m)
         self.wheels = {name: _WheelState(name, i) for i, name in enumerate(WHEEL_NAMES)}
         self._wheel_list = tuple(self.wheels.values())
         self._stale_wheels = 0
@@ -249,6 +263,15 @@ class GatewayCore:
         w.outputs.add(len(out))
         last = rows[-1]
         w.last_bias, w.last_speed = last[2], last[3]
+        recent = self._recent_speeds
+        for t, _omega, _bias, speed, _lost in rows:  # (t, v_left, v_right): both wheels share the output grid
+            if recent and recent[-1][0] == t:
+                prev = recent[-1]
+                recent[-1] = (t, speed, prev[2]) if w.index == 0 else (t, prev[1], speed)
+            else:
+                recent.append((t, speed, None) if w.index == 0 else (t, None, speed))
+        if self._speed_fixes:
+            self._drain_speed_fixes()
         return out
 
     def _odometry_outputs(self, t_host: float, rows: list[tuple[Any, ...]]) -> list[Output]:
@@ -276,6 +299,9 @@ class GatewayCore:
             for i, (t, x, y, yaw, v, r, sl, sr) in enumerate(rows)
         ]
         self.odom_rate.add(len(out))
+        last = rows[-1]
+        if last[6] is not None and last[7] is not None:
+            self._distance_m = 0.5 * (abs(last[6]) + abs(last[7]))
         return out
 
     def _pose_output(self, t_host: float, pose: Any, source: str) -> Output:
@@ -359,13 +385,14 @@ class GatewayCore:
         self.last_fix = payload
         self.gps_rate.add()
         outputs = [self._out("gps", payload)]
-        if east is None or north is None:
+        if east is None or north is None or not fix.usable:  # quality 6/7/8, RMC E/M/S: published, not fused
             return outputs
         self.last_fix_t = t
         if self.first_fix_t is None:
             self.first_fix_t = t_host
         if fix.hdop is not None and fix.hdop > self.cfg.fusion.max_hdop:
             return outputs  # published, but not fused (fusion would reject it too; saves the update)
+        self._calibrate(t, east, north, fix.speed_m_s)
         self._flush_odometry()
         fused = self.fusion.add_gps(t, east, north, fix.hdop, int(fix.fix_quality))
         if fused is not None:
@@ -374,18 +401,77 @@ class GatewayCore:
         self._maybe_anchor(t_host)
         return outputs
 
+    def _calibrate(self, t: float, east: float, north: float, speed_m_s: float | None) -> None:
+        """Feed this run's calibration with a fix: Doppler speed against the wheels (eq. C1), and the course over
+        ground from the previous fix `calibration.COURSE_STEP_M` or more away against the compass (eq. C4)."""
+        if speed_m_s is not None:  # the wheels' speed at t usually completes a few ms later
+            self._speed_fixes.append((t, float(speed_m_s)))
+            self._drain_speed_fixes()
+        if self._course_from is None:
+            self._course_from = (east, north)
+            return
+        e0, n0 = self._course_from
+        if math.hypot(east - e0, north - n0) >= calib.COURSE_STEP_M:
+            if self.last_heading is not None:
+                self.compass_cal.add(t, self.last_heading[1], math.atan2(north - n0, east - e0))
+            self._course_from = (east, north)
+
+    def _drain_speed_fixes(self) -> None:
+        """Eq. C1 for each waiting Doppler speed that the wheels' published speeds now cover (older ones than
+        the kept speeds are dropped)."""
+        pending = self._speed_fixes
+        rows = [(ti, vl, vr) for ti, vl, vr in self._recent_speeds if vl is not None and vr is not None]
+        while pending:
+            t, v_gps = pending[0]
+            if len(rows) < 2 or t > rows[-1][0]:
+                return
+            pending.popleft()
+            if t >= rows[0][0]:
+                a = np.asarray(rows, dtype=np.float64)
+                v = float(0.5 * (np.interp(t, a[:, 0], a[:, 1]) + np.interp(t, a[:, 0], a[:, 2])))
+                self.speed_scale.add(v, v_gps, t)
+
+    def calibration_now(self) -> calib.Calibration:
+        """The calibration file's estimates with this run's merged in (eq. C5): what the daemon saves."""
+        found: dict[str, calib.Estimate] = {}
+        s = self.speed_scale.estimate()
+        if s is not None:
+            s_in_use = (self.calibration_prior.estimates["radius_scale"].value
+                        if "radius_scale" in self.calibration_applied else 1.0)
+            found["radius_scale"] = calib.Estimate(s.value * s_in_use, s.sigma * s_in_use, s.n, s.source)
+        c = self.compass_cal.estimate()
+        if c is not None:
+            found["compass_offset_deg"] = c
+        return calib.merged(self.calibration_prior, found, self._distance_m) if found else self.calibration_prior
+
+    def _calibration_output(self, t_host: float) -> Output:
+        cal = self.calibration_now()
+        payload: dict[str, Any] = {"t": t_host, "t_host": t_host}
+        for name in calib.ESTIMATES:
+            e = cal.estimates.get(name)
+            payload[name] = None if e is None else finite_float(e.value)
+            payload[f"{name}_sigma"] = None if e is None else finite_float(e.sigma)
+        payload["applied"] = ",".join(self.calibration_applied)
+        payload["distance_m"] = cal.distance_m
+        return self._out("calibration", payload)
+
     def _maybe_anchor(self, t_host: float) -> None:
         """Anchor dead reckoning in UTM once: at the first fix and the first heading (or yaw 0 when no heading
         came within `ANCHOR_HEADING_WAIT_S` of the first fix)."""
-        if self.anchored or self.last_fix is None or self.last_fix.get("east_m") is None:
+        fix = self.last_fix
+        if self.anchored or fix is None or fix.get("east_m") is None:
+            return
+        if fix["fix_quality"] in self._gnss.NOT_MEASURED_QUALITIES:  # an estimated, manual or simulated position
             return
         if self.last_heading is not None:
             yaw, src = self.last_heading[1], self.last_heading[2]
+            if self.compass_offset_rad is not None:  # the calibrated compass offset (eq. C6)
+                yaw, src = float(self._gnss.wrap_angle(yaw - self.compass_offset_rad)), f"{src} less the compass offset"
         elif self.first_fix_t is not None and t_host - self.first_fix_t >= ANCHOR_HEADING_WAIT_S:
             yaw, src = 0.0, "none"
         else:
             return
-        x, y = float(self.last_fix["east_m"]), float(self.last_fix["north_m"])
+        x, y = float(fix["east_m"]), float(fix["north_m"])
         self.odometry.set_origin(x, y, yaw)
         self._anchor_row = int(self.odometry.core.diagnostics()["outputs"])  # the first odometry row in UTM
         self.anchored = True
@@ -410,7 +496,7 @@ class GatewayCore:
                 w.samples_when_stale = self.stream.samples(w.index)
                 self._stale_wheels += 1
                 log.warning("wheel stale: no samples", extra={"wheel": w.name, "age_s": t_host - ref})
-        return [self._out("diagnostics", self.diagnostics(t_host))]
+        return [self._calibration_output(t_host), self._out("diagnostics", self.diagnostics(t_host))]
 
     def _fusion_diagnostics(self) -> dict[str, Any]:
         """Fusion counters without its wall-clock update timings (not a function of the inputs: the daemon

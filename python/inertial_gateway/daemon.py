@@ -7,12 +7,16 @@ one lock around the core, the Zenoh output (`zenoh_io.ZenohOutput`), the MCAP re
 output comes from the core, so a recording replays bit for bit.
 
 Outputs per chunk are published one message per output sample (each 100 Hz speed row is one message); see
-docs/zenoh.md for the key space and the payload schemas.
+docs/zenoh.md for the key space and the payload schemas. With ``[ros2] enabled`` the same outputs also go out as
+ROS 2 topics on the same Zenoh session (`ros2.Ros2Output`, docs/ros2.md), with ``[foxglove] listen`` to a live
+Foxglove WebSocket server (`foxglove.FoxgloveServer`); both after the JSON puts of a stage, from the payloads the
+core produced.
 """
 
 from __future__ import annotations
 
 import gc
+import json
 import logging
 import math
 import os
@@ -27,6 +31,8 @@ from typing import Any
 
 import numpy as np
 
+from . import calibration
+from .calibration import Calibration
 from .config import GatewayConfig, SerialPortConfig
 from .core import GatewayCore, Output
 from .diagnostics import ProcessMetrics, name_os_thread
@@ -205,12 +211,18 @@ class RecordingWriter(threading.Thread):
     POLL_S = 0.25  # 4 wake-ups/s; ~130 items a batch (~1 ms of GIL): a wake-up costs more than an item here
     YIELD_EVERY = 16  # items between GIL releases in a batch
 
-    def __init__(self, path: Path, chunk_s: float, cfg: GatewayConfig) -> None:
+    def __init__(self, path: Path, chunk_s: float, cfg: GatewayConfig, calibration: Calibration | None = None) -> None:
         super().__init__(name="recorder", daemon=True)
         from .recording import Recorder
 
         self.path = path
-        self.recorder = Recorder(str(path), chunk_s=chunk_s, config=cfg)
+        views = None
+        if cfg.foxglove.record:  # Foxglove-schema channels beside the JSON ones, made in this thread
+            from .foxglove import RecordingViews
+
+            views = RecordingViews(cfg)
+        meta = None if calibration is None else {"calibration_json": json.dumps(calibration.to_json())}
+        self.recorder = Recorder(str(path), chunk_s=chunk_s, config=cfg, views=views, metadata=meta)
         self._items: list[tuple[str, str, float, Any]] = []
         self._done = threading.Event()
         self.records = 0
@@ -289,7 +301,12 @@ class Daemon:
         self._wheel_reader: SerialReader | None = None
         self.recorder: RecordingWriter | None = None
         self.zout: Any = None
+        self.ros2: Any = None  # ros2.Ros2Output with [ros2] enabled
+        self.fox: Any = None  # foxglove.FoxgloveServer with [foxglove] listen
         self.metrics = ProcessMetrics()
+        self.calibration_prior: Calibration | None = None
+        self._calibration_file_usable = True
+        self._next_calibration_save = time.monotonic()
         self._t_start = time.time()
 
     # -------------------------------------------------------------------------------------------- data path
@@ -335,6 +352,13 @@ class Daemon:
         if encoded and not produced:
             # serial arrival -> first outputs of the chunk published: the daemon's share of the end-to-end latency
             self.data_path_s.append(time.time() - t_host)
+        ros2, fox = self.ros2, self.fox
+        if ros2 is not None or fox is not None:  # after the JSON puts: the same payloads, never delaying those
+            for key, text, payload in encoded:
+                if ros2 is not None:
+                    ros2.put(key, payload)
+                if fox is not None:
+                    fox.put(key, text, payload)
         return produced or bool(encoded)
 
     def _wait_out_wheel_window(self) -> None:
@@ -387,7 +411,8 @@ class Daemon:
             stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
             path = Path(rc.dir) / f"{self.cfg.vehicle.name}-{stamp}.mcap"
         try:
-            self.recorder = RecordingWriter(path, self.record_chunk_s or rc.chunk_s, self.cfg)
+            self.recorder = RecordingWriter(path, self.record_chunk_s or rc.chunk_s, self.cfg,
+                                            calibration=self.calibration_prior)
         except (ImportError, OSError) as exc:
             log.error("cannot open the recorder" + ("" if self.record_path is not None else ": recording disabled"),
                       extra={"path": str(path), "error": repr(exc)})
@@ -397,6 +422,43 @@ class Daemon:
         log.info("recording", extra={"path": str(path)})
         return True
 
+    def _open_viewers(self) -> None:
+        """The ROS 2 output ([ros2] enabled) on the daemon's Zenoh session and the Foxglove server ([foxglove]
+        listen); either failing is logged and the daemon runs on without it."""
+        if self.cfg.ros2.enabled:
+            try:
+                from .ros2 import Ros2Output
+
+                self.ros2 = Ros2Output(self.cfg, self.zout.session)
+                log.info("ROS 2 output", extra={"node": self.ros2.node_token_key,
+                                                "topics": [ep.key for ep in self.ros2.endpoints.values()]})
+            except Exception as exc:  # noqa: BLE001 - ImportError (rosbags), a Zenoh error: run on without it
+                log.error("cannot start the ROS 2 output", extra={"error": repr(exc)})
+                self.ros2 = None
+        if self.cfg.foxglove.listen:
+            try:
+                from .foxglove import FoxgloveServer
+
+                self.fox = FoxgloveServer(self.cfg)
+                log.info("Foxglove server", extra={"address": self.fox.address})
+            except Exception as exc:  # noqa: BLE001 - ImportError (foxglove-sdk), the port taken: run on without it
+                log.error("cannot start the Foxglove server", extra={"listen": self.cfg.foxglove.listen,
+                                                                      "error": repr(exc)})
+                self.fox = None
+
+    def _close_outputs(self) -> None:
+        """Close the Foxglove server, the ROS 2 output (its tokens leave the graph), then the Zenoh output."""
+        for name in ("fox", "ros2"):
+            out = getattr(self, name)
+            setattr(self, name, None)
+            if out is not None:
+                try:
+                    out.close()
+                except Exception as exc:  # noqa: BLE001 - shutting down: log and go on
+                    log.warning("closing an output failed", extra={"output": name, "error": repr(exc)})
+        if self.zout is not None:
+            self.zout.close()
+
     def run(self) -> int:
         """Run until stopped; returns the exit code (0 after SIGINT/SIGTERM, 1 if start-up failed)."""
         import sdnotify
@@ -405,8 +467,9 @@ class Daemon:
         from .zenoh_io import ZenohOutput
 
         notifier = sdnotify.SystemdNotifier()
+        self.calibration_prior = self._load_calibration()
         try:
-            self.core = GatewayCore(self.cfg)
+            self.core = GatewayCore(self.cfg, self.calibration_prior)
         except Exception:
             log.exception("cannot build the pipeline")
             return 1
@@ -415,8 +478,9 @@ class Daemon:
         except zenoh.ZError as exc:
             log.error("cannot open the Zenoh session", extra={"error": str(exc)})
             return 1
+        self._open_viewers()
         if not self._open_recorder() and self.record_path is not None:
-            self.zout.close()
+            self._close_outputs()
             return 1
         core = self.core
         ports: list[tuple[str, str, SerialPortConfig, tuple[Callable[[float, bytes], list[Output]], ...]]] = [
@@ -479,6 +543,8 @@ class Daemon:
                 if all(r.is_alive() and time.monotonic() - r.heartbeat < 5.0 for r in self.readers):
                     notifier.notify("WATCHDOG=1")
                 notifier.notify(f"STATUS={self._status_line()}")
+                if time.monotonic() >= self._next_calibration_save:
+                    self._save_calibration()
         finally:
             notifier.notify("STOPPING=1")
             self._shutdown()
@@ -494,14 +560,45 @@ class Daemon:
         log.info("stopping", extra={"signal": signal.Signals(signum).name})
         self.stop.set()
 
+    def _load_calibration(self) -> Calibration | None:
+        """The ``[calibration] file`` for this vehicle, or None (no file configured, none yet, or one that cannot
+        be used: logged, and then not overwritten)."""
+        path = self.cfg.calibration.file
+        if not path:
+            return None
+        cal, warning = calibration.load(path, self.cfg.vehicle)
+        if warning:
+            log.warning(warning + " (starting from the configured values; the file is left as it is)")
+            self._calibration_file_usable = False
+            return None
+        if cal.estimates:
+            log.info("calibration loaded", extra={"path": path, "estimates": {k: e.to_json() for k, e in
+                                                                               cal.estimates.items()}})
+        return cal
+
+    def _save_calibration(self) -> None:
+        """Save the core's calibration atomically (`calibration.save`); a failure is logged, never fatal."""
+        self._next_calibration_save = time.monotonic() + self.cfg.calibration.save_period_s
+        path = self.cfg.calibration.file
+        if not path or self.core is None or not self._calibration_file_usable:
+            return
+        with self.lock:
+            cal = self.core.calibration_now()
+        if not cal.estimates:
+            return
+        try:
+            calibration.save(path, cal)
+        except OSError as exc:
+            log.error("cannot save the calibration", extra={"path": path, "error": str(exc)})
+
     def _shutdown(self) -> None:
         self.stop.set()
         for r in self.readers:
             r.join(timeout=2.0 + r.port.timeout_s)
+        self._save_calibration()
         with self.lock:  # no chunk in flight any more
             if self.recorder is not None:
                 self.recorder.close()
                 log.info("recording closed", extra=self.recorder.state())
-            if self.zout is not None:
-                self.zout.close()
+            self._close_outputs()
         log.info("gateway stopped")

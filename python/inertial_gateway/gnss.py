@@ -11,7 +11,15 @@ NMEA 0183 (``format="nmea"``, any talker: GP, GN, GL, GA, GB, BD, ...), parsed w
   send them after, the values are one epoch old).
 - ``RMC`` date (and time, speed, course). It also yields a `GnssFix` (no altitude, satellites or HDOP) as long as the
   stream has carried no GGA, so RMC-only receivers work; once a GGA was seen RMC only supplies date, speed and course.
+  Its mode indicator becomes the GGA-style quality (A 1, D 2, P 3, R 4, F 5, E 6, M 7, S 8, N 0).
+- ``ZDA`` date and time (no record).
 - ``VTG`` speed and course over ground; ``HDT`` and ``THS`` true heading -> `Heading`.
+
+Which fixes are measurements: `GnssFix.usable`. GGA quality 0 (no fix), 6 (estimated: the receiver's own dead
+reckoning, e.g. in a tunnel), 7 (manual input) and 8 (simulator), and RMC mode N/E/M/S, carry a position that is not a
+GNSS measurement of where the antenna is: the fusion must not take them (the daemon's core and the interchange reader
+skip fixes that are not ``usable``); `decode` shows them, with ``"usable": false``. `GnssFix.valid` only says that
+a position is there.
 
 VectorNav ASCII (``format="vectornav"``): ``$VNYMR`` / ``$VNYPR`` (yaw, pitch, roll, ...) -> `Heading`; ``$VNINS``
 (GPS time of week, week, INS status, yaw, pitch, roll, lat, lon, alt, velocity NED, uncertainties) -> `GnssFix` and
@@ -19,14 +27,14 @@ VectorNav ASCII (``format="vectornav"``): ``$VNYMR`` / ``$VNYPR`` (yaw, pitch, r
 8-bit XOR checksum ``*XX`` and the 16-bit CRC ``*XXXX`` (CRC-16/CCITT as VectorNav computes it: poly 0x1021,
 initial value 0, no reflection, over the bytes between ``$`` and ``*``) are verified.
 
-Time: ``t_utc_s`` is POSIX seconds (UTC). NMEA sentences carry only the time of day; the date comes from the latest
-RMC. A stream without RMC (GGA only) takes its date from the host clock: the UTC date of the ``t_host`` passed to
-`GnssParser.feed` (or of ``time.time()`` when none is passed), choosing among yesterday, today and tomorrow the day
-that puts the fix nearest to the host time, so a fix at 23:59:59.9 read just after midnight is dated correctly. Later
-fixes follow on from the previous one (a time of day that goes back by more than 12 h is the next day), so the host
-clock is consulted only until the first dated fix. A host clock that is days off (no RTC, no network) therefore
-shifts GGA-only times by whole days; give the parser ``date=`` in that case. VectorNav GPS time is converted to UTC
-with the leap-second table below.
+Time: ``t_utc_s`` is POSIX seconds (UTC). GGA carries only the time of day; the date comes from the latest dated
+sentence (RMC with a date, or ZDA), or from ``date=`` given to the parser. A GGA (or an RMC without a date) before
+any date is known has ``t_utc_s = None``: the parser never guesses the date from the host clock (a host without RTC
+or network is days off, and a wrong date would be mapped to a wrong time). Consumers time such a fix by its arrival
+(the daemon's core) or skip it; they never map it through a UTC clock. Once dated, later times of day follow on
+from the previous one, choosing among the day before, the same day and the day after the one nearest to it (a time
+of day that goes back by more than 12 h is the next day), so a drive across midnight stays continuous. VectorNav
+GPS time is converted to UTC with the leap-second table below.
 
 Headings: compass and INS yaw is clockwise from north (degrees); the ENU yaw (REP-103: 0 = east, counter-clockwise
 positive) is ``yaw_enu = wrap(pi/2 - radians(heading))`` into [-pi, pi).
@@ -40,7 +48,6 @@ from __future__ import annotations
 import datetime as _dt
 import math
 import re
-import time
 from dataclasses import asdict, dataclass
 from typing import Any, overload
 
@@ -87,6 +94,8 @@ _LINE_END = re.compile(rb"[\r\n]")
 _TIME_PREFIX = re.compile(rb"^\s*([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\s*,\s*$")
 # RMC/GNS position mode indicator -> GGA-style fix quality
 _MODE_QUALITY = {"A": 1, "D": 2, "P": 3, "R": 4, "F": 5, "E": 6, "M": 7, "S": 8, "N": 0}
+# GGA fix qualities whose position is not a GNSS measurement: no fix, estimated (dead reckoning), manual, simulator
+NOT_MEASURED_QUALITIES = frozenset({0, 6, 7, 8})
 
 FORMATS = ("nmea", "vectornav")
 
@@ -96,7 +105,8 @@ class GnssFix:
     """One position fix. ``None`` where the sentence does not give the value.
 
     ``fix_quality`` follows GGA: 0 no fix (ignore the fix), 1 GPS, 2 DGPS, 3 PPS, 4 RTK fixed, 5 RTK float,
-    6 dead reckoning, 7 manual, 8 simulation. ``course_deg`` is clockwise from true north.
+    6 estimated (dead reckoning), 7 manual, 8 simulation; only `usable` fixes are measurements. ``t_utc_s`` is None
+    when the sentence has no time or no date is known yet. ``course_deg`` is clockwise from true north.
     """
 
     t_utc_s: float | None
@@ -112,12 +122,18 @@ class GnssFix:
 
     @property
     def valid(self) -> bool:
-        """A usable position: fix quality above 0 and a latitude and longitude."""
+        """A position is there: fix quality above 0 and a latitude and longitude (see `usable`)."""
         return self.fix_quality > 0 and self.lat_deg is not None and self.lon_deg is not None
 
+    @property
+    def usable(self) -> bool:
+        """A GNSS measurement the fusion may use: `valid`, and the quality is not 6 (estimated, dead reckoning),
+        7 (manual) or 8 (simulator) (`NOT_MEASURED_QUALITIES`; RMC modes E, M, S likewise)."""
+        return self.valid and self.fix_quality not in NOT_MEASURED_QUALITIES
+
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready: ``kind="fix"`` plus every field."""
-        return {"kind": "fix", **asdict(self)}
+        """JSON-ready: ``kind="fix"`` plus every field and ``usable``."""
+        return {"kind": "fix", **asdict(self), "usable": self.usable}
 
 
 @dataclass(frozen=True)
@@ -234,6 +250,8 @@ class GnssParser:
     SKIP_KEYS = tuple(sorted(set(_STAT_KEYS) - set(_USED_KEYS), key=_STAT_KEYS.index))
 
     def __init__(self, format: str = "nmea", date: _dt.date | None = None, require_checksum: bool = True) -> None:
+        """``date`` (UTC) dates the fixes before the stream's first dated sentence (RMC, ZDA); without it they have
+        no time."""
         if format not in FORMATS:
             raise ValueError(f"GnssParser format must be one of {FORMATS}, got {format!r}")
         self.format = format
@@ -246,7 +264,6 @@ class GnssParser:
         self._gga_seen = False
         self._last_rmc_fix_tod: float | None = None
         self._motion: tuple[float | None, float | None] | None = None  # (speed_m_s, course_deg) since last GGA
-        self._t_host: float | None = None
 
     # ------------------------------------------------------------------------------------------------ public
 
@@ -258,10 +275,10 @@ class GnssParser:
     def feed(self, data: bytes | bytearray | memoryview, t_host: float | None = None) -> list[GnssFix | Heading]:
         """Parse a chunk; returns the records completed by it, in stream order. Never raises on input bytes.
 
-        ``t_host`` (POSIX seconds of the host clock when the chunk arrived) is only used to date GGA-only streams;
-        pass it to keep the parser a pure function of its inputs (replay). Without it the host clock is read.
+        ``t_host`` (the host clock when the chunk arrived) is accepted for the callers' convenience and not used: the
+        records depend on the bytes alone (the host clock never dates a fix; see the module docstring).
         """
-        self._t_host = t_host
+        del t_host
         out: list[GnssFix | Heading] = []
         self._buf += data
         start = 0
@@ -374,7 +391,14 @@ class GnssParser:
             self._stats["unsupported"] += 1
             return []
         msgid = hdr[2:]
-        handler = {"GGA": self._gga, "RMC": self._rmc, "VTG": self._vtg, "HDT": self._hdt, "THS": self._ths}.get(msgid)
+        handler = {
+            "GGA": self._gga,
+            "RMC": self._rmc,
+            "ZDA": self._zda,
+            "VTG": self._vtg,
+            "HDT": self._hdt,
+            "THS": self._ths,
+        }.get(msgid)
         if handler is None:
             self._stats["unsupported"] += 1
             return []
@@ -388,10 +412,11 @@ class GnssParser:
         self._stats["sentences_ok"] += 1
         return out
 
-    def _utc_from_tod(self, tod: float) -> float:
+    def _utc_from_tod(self, tod: float) -> float | None:
+        """UTC of a time of day: on the day that puts it nearest the last dated time; None before any date."""
         ref = self._ref_utc
         if ref is None:
-            ref = self._t_host if self._t_host is not None else time.time()
+            return None
         base = _day_start(ref) + tod
         t = min((base - _DAY_S, base, base + _DAY_S), key=lambda c: abs(c - ref))
         self._ref_utc = t
@@ -459,6 +484,13 @@ class GnssParser:
                 source="RMC",
             )
         ]
+
+    def _zda(self, msg: NMEAMessage) -> list[GnssFix | Heading]:
+        if msg.time == "" or "" in (msg.day, msg.month, msg.year):
+            raise ValueError("ZDA without time or date")
+        day = _dt.datetime(int(msg.year), int(msg.month), int(msg.day), tzinfo=_dt.UTC).timestamp()
+        self._ref_utc = day + _tod_seconds(msg.time)
+        return []
 
     def _vtg(self, msg: NMEAMessage) -> list[GnssFix | Heading]:
         kmh = _opt_float(msg.sogk)

@@ -27,6 +27,7 @@ import numpy.typing as npt
 from numpy.lib.stride_tricks import sliding_window_view
 
 from .config import WHEEL_NAMES, ConfigError, VehicleConfig, load_vehicle
+from .gnss import NOT_MEASURED_QUALITIES
 
 if TYPE_CHECKING:  # pragma: no cover
     from .pipeline import OdometryBatch, SpeedBatch
@@ -88,6 +89,10 @@ class GpsData:
     notes: list[str] = field(default_factory=list)
     east_m: F64 | None = None  # UTM easting of each fix (m), filled by the caller (the fusion needs it)
     north_m: F64 | None = None  # UTM northing (m), same zone
+    # the receiver's Doppler velocity (interchange.md: optional columns): speed over ground (m/s) and course over
+    # ground (degrees clockwise from true north); None when the file has no such column, NaN where empty
+    speed_m_s: F64 | None = None
+    course_deg: F64 | None = None
 
     def __len__(self) -> int:
         return int(self.t.size)
@@ -686,11 +691,11 @@ def _increasing_rows(table: _Table, t: F64, notes: list[str]) -> npt.NDArray[np.
 
 
 def read_gps_csv(path: str | Path) -> GpsData:
-    """Read ``gps.csv`` (t, lat, lon required; alt, fix, hdop optional). Rows with ``fix`` 0 are dropped;
-    an empty ``fix`` counts as a fix."""
+    """Read ``gps.csv`` (t, lat, lon required; alt, fix, hdop, speed_m_s, course_deg optional). Rows with ``fix`` 0
+    are dropped; an empty ``fix`` counts as a fix."""
     path = Path(path)
     cols = [_Column("t", "f", True), _Column("lat", "f", True, False), _Column("lon", "f", True, False)]
-    cols += [_Column(n, "f", False) for n in ("alt", "fix", "hdop")]
+    cols += [_Column(n, "f", False) for n in ("alt", "fix", "hdop", "speed_m_s", "course_deg")]
     table = _read_table(path, cols)
     c = table.columns
     t = c["t"]
@@ -700,7 +705,8 @@ def read_gps_csv(path: str | Path) -> GpsData:
     nan = np.full(n, np.nan)
     fix = c.get("fix", np.full(n, 1.0))
     fix = np.where(np.isnan(fix), 1.0, fix)
-    keep = (fix != 0) & in_order
+    # fix 0 (no fix) and 6/7/8 (estimated, manual, simulator: not measurements) are not used
+    keep = ~np.isin(fix, sorted(NOT_MEASURED_QUALITIES)) & in_order
     # lat/lon may be empty on no-fix rows; on the others they must be WGS84 angles
     for name, lim in (("lat", 90.0), ("lon", 360.0)):
         badrow = np.flatnonzero(keep & ~(np.abs(c[name]) <= lim))
@@ -718,6 +724,8 @@ def read_gps_csv(path: str | Path) -> GpsData:
         source=path.name,
         rows_no_fix=int((in_order & (fix == 0)).sum()),
         notes=notes,
+        speed_m_s=c["speed_m_s"][keep] if "speed_m_s" in c else None,
+        course_deg=c["course_deg"][keep] if "course_deg" in c else None,
     )
 
 
@@ -746,7 +754,7 @@ def read_gps_nmea(path: str | Path) -> tuple[GpsData, HeadingData | None]:
             continue
         t = float(t)
         if isinstance(rec, GnssFix):
-            if rec.fix_quality == 0 or rec.lat_deg is None or rec.lon_deg is None:
+            if not rec.usable:  # no fix, or not a measurement (quality 6/7/8, RMC modes E/M/S/N)
                 no_fix += 1
                 continue
             fixes.append((float(t), rec))
@@ -771,6 +779,8 @@ def read_gps_nmea(path: str | Path) -> tuple[GpsData, HeadingData | None]:
         source=path.name,
         rows_no_fix=no_fix,
         notes=notes,
+        speed_m_s=col(lambda f: f.speed_m_s),
+        course_deg=col(lambda f: f.course_deg),
     )
     heading = None
     if headings:

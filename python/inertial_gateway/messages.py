@@ -124,6 +124,28 @@ class HeadingMsg:
 
 
 @dataclass(frozen=True)
+class CalibrationMsg:
+    """``calibration``: the vehicle's self-calibration (docs/calibration.md): each estimate with its 1-sigma, as
+    kept in the calibration file plus what this run has found; ``applied`` lists those in use (comma-separated)."""
+
+    t: float
+    radius_scale: float | None = None
+    radius_scale_sigma: float | None = None
+    relative_scale: float | None = None
+    relative_scale_sigma: float | None = None
+    track_width_m: float | None = None
+    track_width_m_sigma: float | None = None
+    compass_offset_deg: float | None = None
+    compass_offset_deg_sigma: float | None = None
+    applied: str | None = None
+    distance_m: float | None = None  # driven under calibration, earlier runs included
+    t_host: float | None = None
+    seq: int | None = None  # per-key counter from 0 at daemon start: gaps show lost messages
+    key: str = ""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
 class Diagnostics:
     """``diagnostics``: free-form counters; ``data`` is the whole payload."""
 
@@ -133,7 +155,7 @@ class Diagnostics:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-Message = WheelSpeed | Odometry | Pose | GpsFix | HeadingMsg | Diagnostics
+Message = WheelSpeed | Odometry | Pose | GpsFix | HeadingMsg | CalibrationMsg | Diagnostics
 
 MESSAGE_TYPES: dict[str, type] = {
     "wheels/left/speed": WheelSpeed,
@@ -142,6 +164,7 @@ MESSAGE_TYPES: dict[str, type] = {
     "pose": Pose,
     "gps": GpsFix,
     "heading": HeadingMsg,
+    "calibration": CalibrationMsg,
     "diagnostics": Diagnostics,
 }
 TELEMETRY_KEYS = tuple(MESSAGE_TYPES)  # every output key, in the order docs/zenoh.md lists them

@@ -33,6 +33,15 @@ Samples whose time does not increase, or whose time or gyro values are not finit
 Both wheels (`OdometryEstimator`): each wheel's cumulative distance (the same integral times the radius) is
 interpolated onto the common grid t_j, and the increments feed dead reckoning (`speedcore.DeadReckoning`, eq. 16).
 
+Heading (``yaw_source``, the config's ``[odometry] yaw_source``; docs/inplane.md eqs. I15-I22): with "auto" or
+"inplane", each wheel also runs `speedcore.InPlaneYaw` on its gyro and accelerometer (optional per sample, NaN rows
+allowed) from its first accelerometer sample on, flagged with the standstill of step 2; the estimator's axle scale
+cos(tilt) then corrects that wheel's axle rate (eq. I15). Per grid step, the wheels' in-plane yaw rates and the
+differential (v_R - v_L) / track, corrected by the wheels' relative scale fitted online against the in-plane rate,
+are combined by inverse variances ("auto"; "inplane": the in-plane rates alone, the corrected differential only in
+steps without them). "differential", and any stream without accelerometer, give eq. 16 bit for bit. Every odometry
+row carries the variance of its step's yaw rate and the heading variance accumulated since the origin.
+
 Radio gaps: a wheel's sample interval longer than `GAP_BRIDGE_S` is not bridged: the wheel's distance is held over it
 (no distance is invented), no speed is output for grid intervals that overlap it, and it is listed in
 `diagnostics()` (intervals above `GAP_FACTOR` nominal periods are counted as gaps). Dead reckoning then holds the
@@ -74,6 +83,8 @@ GAP_FACTOR: float = _C["GAP_FACTOR"]  # a sample interval above this many nomina
 WINDOW_SPAN_FACTOR: float = _C["WINDOW_SPAN_FACTOR"]  # a standstill window spanning more than this times its length
 QUANT_RAD_S: float = _C["QUANT_RAD_S"]  # standstill statistics on integer counts of this size (exact sums)
 MAX_LISTED = int(_C["MAX_LISTED"])  # gaps / standstill runs / bias events listed in diagnostics (all are counted)
+INPLANE_ACCEL_MAX_AGE_S: float = _C["INPLANE_ACCEL_MAX_AGE_S"]  # a wheel's in-plane rate counts this long after accel
+YAW_SOURCES = ("auto", "inplane", "differential")  # OdometryEstimator's yaw_source ([odometry] yaw_source)
 
 
 # ---------------------------------------------------------------------------------------------------- batches
@@ -112,9 +123,15 @@ class SpeedBatch:
 _SPEED_FIELDS = ("t", "omega_rad_s", "bias_rad_s", "speed_m_s")
 
 
-@dataclass
+@dataclass(init=False)
 class OdometryBatch:
-    """Dead reckoning (eq. 16) at ``filt.output_rate_hz``; ``s_left_m``/``s_right_m`` are cumulative wheel distances."""
+    """Dead reckoning (eq. 16) at ``filt.output_rate_hz``; ``s_left_m``/``s_right_m`` are cumulative wheel distances.
+
+    Besides the eight pose columns (the dataclass fields, which other code builds batches from), a batch holds the
+    heading's uncertainty (docs/inplane.md): ``yaw_rate_var``, the variance of each step's yaw rate ((rad/s)^2,
+    infinite on frozen steps), and ``yaw_var``, the heading variance accumulated since the origin (rad^2). They
+    are NaN when not given (a batch built from the eight columns only).
+    """
 
     t: F64
     x_m: F64
@@ -125,24 +142,53 @@ class OdometryBatch:
     s_left_m: F64
     s_right_m: F64
 
+    def __init__(
+        self,
+        t: F64,
+        x_m: F64,
+        y_m: F64,
+        yaw_enu: F64,
+        v_m_s: F64,
+        yaw_rate_rad_s: F64,
+        s_left_m: F64,
+        s_right_m: F64,
+        yaw_rate_var: F64 | None = None,
+        yaw_var: F64 | None = None,
+    ) -> None:
+        self.t = t
+        self.x_m = x_m
+        self.y_m = y_m
+        self.yaw_enu = yaw_enu
+        self.v_m_s = v_m_s
+        self.yaw_rate_rad_s = yaw_rate_rad_s
+        self.s_left_m = s_left_m
+        self.s_right_m = s_right_m
+        nan = np.full(np.shape(t), np.nan)
+        self.yaw_rate_var: F64 = nan if yaw_rate_var is None else yaw_rate_var
+        self.yaw_var: F64 = nan.copy() if yaw_var is None else yaw_var
+
     def __len__(self) -> int:
         return int(self.t.size)
 
     @classmethod
     def empty(cls) -> OdometryBatch:
         """A batch of no rows."""
-        return cls(*(_empty() for _ in range(8)))
+        return cls(*(_empty() for _ in _ODOM_COLUMNS))
 
     @classmethod
     def concat(cls, batches: list[OdometryBatch]) -> OdometryBatch:
         """``batches`` joined in order; no batches: `empty`."""
         if not batches:
             return cls.empty()
-        return cls(*(np.concatenate([getattr(b, f.name) for b in batches]) for f in fields(cls)))
+        return cls(*(np.concatenate([getattr(b, c) for b in batches]) for c in _ODOM_COLUMNS))
 
     def slice(self, start: int, stop: int) -> OdometryBatch:
         """Rows ``start:stop`` of every column (numpy views, not copies)."""
-        return OdometryBatch(*(getattr(self, f.name)[start:stop] for f in fields(self)))
+        return OdometryBatch(*(getattr(self, c)[start:stop] for c in _ODOM_COLUMNS))
+
+
+# the pose columns (dataclass fields) and the heading's uncertainty, in the order of speedcore's odometry tuple
+_ODOM_COLUMNS = (*(f.name for f in fields(OdometryBatch)), "yaw_rate_var", "yaw_var")
 
 
 @dataclass
@@ -174,8 +220,10 @@ def gyro_noise(filt: FilterConfig) -> speedcore.GyroNoise:
     )
 
 
-def _wheel_core(wheel: WheelConfig, filt: FilterConfig, sample_rate_hz: float) -> speedcore.WheelPipeline:
-    """The Rust pipeline of one wheel for this configuration."""
+def _wheel_core(
+    wheel: WheelConfig, filt: FilterConfig, sample_rate_hz: float, inplane: bool = False
+) -> speedcore.WheelPipeline:
+    """The Rust pipeline of one wheel for this configuration (``inplane``: with the in-plane yaw estimator)."""
     if not (sample_rate_hz > 0 and math.isfinite(sample_rate_hz)):
         raise ValueError(f"sample_rate_hz must be positive, got {sample_rate_hz!r}")
     return speedcore.WheelPipeline(
@@ -190,16 +238,17 @@ def _wheel_core(wheel: WheelConfig, filt: FilterConfig, sample_rate_hz: float) -
         standstill_window_s=filt.standstill_window_s,
         standstill_threshold_rad_s=filt.standstill_threshold_rad_s,
         bias_init_min_s=filt.bias_init_min_s,
+        inplane=inplane,
     )
 
 
-def _wheel_diagnostics(core: dict[str, Any], filt: FilterConfig, radius_m: float) -> dict[str, Any]:
-    """The diagnostics dict of one wheel from the Rust counters."""
+def _wheel_diagnostics(core: dict[str, Any], filt: FilterConfig, radius_m: float, inplane: bool) -> dict[str, Any]:
+    """The diagnostics dict of one wheel from the Rust counters (with ``inplane``: the in-plane estimator's too)."""
     t_first = core["t_first_s"]
     span = (core["t_last_s"] - t_first) if t_first is not None else 0.0
     n = core["samples"]
     rate = core["sample_rate_hz"]
-    return {
+    out: dict[str, Any] = {
         "samples": n,
         "dropped_non_increasing": core["dropped"],
         "sample_rate_hz": rate,
@@ -222,6 +271,13 @@ def _wheel_diagnostics(core: dict[str, Any], filt: FilterConfig, radius_m: float
         "rls_forgetting_per_sample": core["rls_forgetting_per_sample"],
         "radius_m": radius_m,
     }
+    if inplane:
+        out["accel_samples"] = core["accel_samples"]
+        # the in-plane estimator (docs/inplane.md): None before the first accelerometer sample; else locked,
+        # tilt_rad, axle_scale, mount_radius_m, mount_offset_m, gyro_bias_rad_s, accel_bias_m_s2, axle_bias_rad_s,
+        # rate_scale_error, noise_rad_s, accel_noise_m_s2, samples, saturated, standstill_samples, relocks
+        out["inplane"] = core["inplane"]
+    return out
 
 
 # ---------------------------------------------------------------------------------------------------- one wheel
@@ -230,11 +286,15 @@ def _wheel_diagnostics(core: dict[str, Any], filt: FilterConfig, radius_m: float
 class WheelEstimator:
     """Per-wheel estimation: axle rate, standstill, bias initialisation, rate filter, output averaging.
 
-    ``feed(t_s, gyro_rad_s)`` takes samples on the common (host) clock in seconds and (N, 3) rad/s, and returns the
-    output intervals they complete. Samples whose time does not increase are dropped (counted in diagnostics).
+    ``feed(t_s, gyro_rad_s, accel_m_s2=None)`` takes samples on the common (host) clock in seconds, (N, 3) rad/s
+    and optionally (N, 3) m/s^2 (NaN rows allowed), and returns the output intervals they complete. Samples whose
+    time does not increase are dropped (counted in diagnostics). With ``inplane``, the wheel runs the in-plane yaw
+    estimator from its first accelerometer sample on, and its axle scale corrects the axle rate (eq. I15).
     """
 
-    def __init__(self, name: str, wheel: WheelConfig, filt: FilterConfig, sample_rate_hz: float) -> None:
+    def __init__(
+        self, name: str, wheel: WheelConfig, filt: FilterConfig, sample_rate_hz: float, inplane: bool = False
+    ) -> None:
         self.name = name
         self.wheel = wheel
         self.filt = filt
@@ -242,21 +302,26 @@ class WheelEstimator:
         self.output_rate_hz = float(filt.output_rate_hz)
         self.radius_m = wheel.effective_radius_m
         self.noise = gyro_noise(filt)
-        self._core = _wheel_core(wheel, filt, self.sample_rate_hz)
+        self._core = _wheel_core(wheel, filt, self.sample_rate_hz, inplane)
         # eqs. 13-14: per sample at this rate, keeping the memory in seconds of filt.rls_forgetting at 1660 Hz
         self.rls_forgetting_per_sample: float | None = self._core.rls_forgetting_per_sample  # None for "kf"
+        self.inplane = inplane
 
-    def feed(self, t_s: npt.ArrayLike, gyro_rad_s: npt.ArrayLike) -> SpeedBatch:
-        """Process samples (t: (N,) s on the common clock; gyro: (N, 3) rad/s); returns the completed outputs."""
+    def feed(
+        self, t_s: npt.ArrayLike, gyro_rad_s: npt.ArrayLike, accel_m_s2: npt.ArrayLike | None = None
+    ) -> SpeedBatch:
+        """Process samples (t: (N,) s on the common clock; gyro: (N, 3) rad/s; accel: (N, 3) m/s^2 or None);
+        returns the completed outputs."""
         try:
-            cols = self._core.feed(t_s, gyro_rad_s)
+            cols = self._core.feed(t_s, gyro_rad_s, accel_m_s2)
         except speedcore.ParameterError as e:
             raise ValueError(str(e)) from e
         return SpeedBatch(self.name, *cols)
 
     def diagnostics(self) -> dict[str, Any]:
-        """Counters and state: samples, dropped, gaps (radio and long), standstill and bias re-seeds, outputs."""
-        return _wheel_diagnostics(self._core.diagnostics(), self.filt, self.radius_m)
+        """Counters and state: samples, dropped, gaps (radio and long), standstill and bias re-seeds, outputs; with
+        ``inplane`` also accel_samples and the in-plane estimator's state (``inplane``)."""
+        return _wheel_diagnostics(self._core.diagnostics(), self.filt, self.radius_m, self.inplane)
 
 
 # ---------------------------------------------------------------------------------------------------- both wheels
@@ -265,23 +330,33 @@ class WheelEstimator:
 class OdometryEstimator:
     """Both wheels and dead reckoning (eq. 16) on the common output grid.
 
-    ``feed(t_s, wheel_index, gyro_rad_s)`` takes interleaved samples of both wheels (wheel_index 0 left, 1 right).
-    ``sample_rate_hz`` is the per-wheel gyro rate (a float, or a mapping wheel name -> rate).
+    ``feed(t_s, wheel_index, gyro_rad_s, accel_m_s2=None)`` takes interleaved samples of both wheels (wheel_index 0
+    left, 1 right; accelerometer (N, 3) m/s^2 with NaN rows, or None). ``sample_rate_hz`` is the per-wheel gyro
+    rate (a float, or a mapping wheel name -> rate). ``yaw_source`` is where the heading comes from (`YAW_SOURCES`,
+    the config's ``[odometry] yaw_source``; see the module docstring): the default "differential" is eq. 16.
     """
 
     def __init__(
-        self, vehicle: VehicleConfig, filt: FilterConfig, sample_rate_hz: float | Mapping[str, float] = 1660.0
+        self,
+        vehicle: VehicleConfig,
+        filt: FilterConfig,
+        sample_rate_hz: float | Mapping[str, float] = 1660.0,
+        yaw_source: str = "differential",
     ) -> None:
+        if yaw_source not in YAW_SOURCES:
+            raise ValueError(f"yaw_source must be one of {', '.join(YAW_SOURCES)}, got {yaw_source!r}")
         self.vehicle = vehicle
         self.filt = filt
+        self.yaw_source = yaw_source
         self.sample_rates_hz = (
             {w: float(sample_rate_hz[w]) for w in WHEEL_NAMES}
             if isinstance(sample_rate_hz, Mapping)
             else dict.fromkeys(WHEEL_NAMES, float(sample_rate_hz))
         )
         self.output_rate_hz = float(filt.output_rate_hz)
-        left, right = (_wheel_core(vehicle.wheel(w), filt, self.sample_rates_hz[w]) for w in WHEEL_NAMES)
-        self._core = speedcore.OdometryPipeline(left, right, vehicle.track_width_m)
+        inplane = yaw_source != "differential"
+        left, right = (_wheel_core(vehicle.wheel(w), filt, self.sample_rates_hz[w], inplane) for w in WHEEL_NAMES)
+        self._core = speedcore.OdometryPipeline(left, right, vehicle.track_width_m, yaw_source=yaw_source)
         self._origin = (0.0, 0.0, 0.0)
 
     @property
@@ -296,13 +371,24 @@ class OdometryEstimator:
         self._origin = (float(x_m), float(y_m), float(yaw_enu))
         self._core.set_origin(*self._origin)
 
-    def feed(self, t_s: npt.ArrayLike, wheel_index: npt.ArrayLike, gyro_rad_s: npt.ArrayLike) -> OdometryOutput:
+    def seed_inplane_from(self, other: OdometryEstimator) -> None:
+        """Start both wheels' in-plane estimators from what ``other``'s have learnt over a drive (the second pass of
+        offline processing: docs/inplane.md)."""
+        self._core.seed_inplane_from(other._core)
+
+    def feed(
+        self,
+        t_s: npt.ArrayLike,
+        wheel_index: npt.ArrayLike,
+        gyro_rad_s: npt.ArrayLike,
+        accel_m_s2: npt.ArrayLike | None = None,
+    ) -> OdometryOutput:
         """Process interleaved samples of both wheels; returns the speeds and odometry they complete."""
         wi = np.asarray(wheel_index)
         if wi.dtype != np.uint8 and wi.size and not bool(((wi == 0) | (wi == 1)).all()):
             raise ValueError("wheel_index must be 0 (left) or 1 (right)")  # before a cast to uint8 could wrap it
         try:
-            left, right, odom = self._core.feed(t_s, wi, gyro_rad_s)
+            left, right, odom = self._core.feed(t_s, wi, gyro_rad_s, accel_m_s2)
         except speedcore.ParameterError as e:
             raise ValueError(str(e)) from e
         return OdometryOutput({"left": SpeedBatch("left", *left), "right": SpeedBatch("right", *right)},
@@ -313,26 +399,33 @@ class OdometryEstimator:
         t_s: F64,
         wheel_index: npt.NDArray[Any],
         gyro_rad_s: F64,
-        chunk: int = 1 << 20,
+        accel_m_s2: F64 | None = None,
         progress: Callable[[int, int], None] | None = None,
+        chunk: int = 1 << 20,
     ) -> OdometryOutput:
-        """Feed a whole recording in chunks of ``chunk`` samples and return everything concatenated
-        (the result does not depend on ``chunk``). ``progress(done, total)`` is called after each chunk."""
+        """Feed a whole recording (accelerometer (N, 3) with NaN rows, or None) in chunks of ``chunk`` samples and
+        return everything concatenated (the result does not depend on ``chunk``). ``progress(done, total)`` is
+        called after each chunk."""
         outs = []
         n = len(t_s)
         for i in range(0, n, chunk):
-            outs.append(self.feed(t_s[i : i + chunk], wheel_index[i : i + chunk], gyro_rad_s[i : i + chunk]))
+            a = None if accel_m_s2 is None else accel_m_s2[i : i + chunk]
+            outs.append(self.feed(t_s[i : i + chunk], wheel_index[i : i + chunk], gyro_rad_s[i : i + chunk], a))
             if progress is not None:
                 progress(min(n, i + chunk), n)
         return OdometryOutput.concat(outs)
 
     def diagnostics(self) -> dict[str, Any]:
-        """Per-wheel diagnostics and odometry counters."""
+        """Per-wheel diagnostics and odometry counters; for the yaw sources "auto" and "inplane" also the wheels'
+        in-plane estimators and the heading (relative scale fit); "differential" gives the diagnostics of eq. 16."""
         core = self._core.diagnostics()
         held = core["held_outputs"]
-        return {
+        inplane = self.yaw_source != "differential"
+        out: dict[str, Any] = {
             "wheels": {
-                w: _wheel_diagnostics(self._core.wheel_diagnostics(i), self.filt, self.vehicle.wheel(w).effective_radius_m)
+                w: _wheel_diagnostics(
+                    self._core.wheel_diagnostics(i), self.filt, self.vehicle.wheel(w).effective_radius_m, inplane
+                )
                 for i, w in enumerate(WHEEL_NAMES)
             },
             "odometry": {
@@ -345,3 +438,8 @@ class OdometryEstimator:
                 "output_rate_hz": self.output_rate_hz,
             },
         }
+        if inplane:
+            # yaw_source, inplane_seen, relative_scale (the right wheel's distance over the left's, less 1) and its
+            # sigma, yaw_gain_error, inplane_steps, corrected_differential_steps, fit_steps
+            out["odometry"]["heading"] = core["heading"]
+        return out

@@ -30,7 +30,17 @@ import numpy as np
 import numpy.typing as npt
 
 from . import __version__
-from .config import WHEEL_NAMES, FilterConfig, FusionConfig, GatewayConfig, VehicleConfig, load_gateway
+from . import calibration as calib
+from .config import (
+    WHEEL_NAMES,
+    CalibrationConfig,
+    FilterConfig,
+    FusionConfig,
+    GatewayConfig,
+    OdometryConfig,
+    VehicleConfig,
+    load_gateway,
+)
 from .gnss import wrap_angle
 from .interchange import (
     Drive,
@@ -50,6 +60,10 @@ F64 = npt.NDArray[np.float64]
 PROGRESS_MIN_SAMPLES = 1_000_000  # show a progress bar for drives with at least this many IMU samples
 MOVING_M_S = 0.1  # "moving" for the mean speed in the speed score
 GPS_COURSE_MIN_M = 10.0  # without a heading: initial yaw from the first fixes this far apart
+ANCHOR_FIT_M = 300.0  # offline, the initial heading from the dead reckoning of this much driving fitted to GPS
+ANCHOR_FIT_MIN_M = 50.0  # ... or of the whole drive when shorter, but not less than this
+TRAJECTORY_RATE_HZ = 10.0  # trajectory.csv: fused poses at least this often, GPS outages included
+COURSE_ALIGN_M = 20.0  # the score's DR drift: start position and the course of the first 20 m aligned to truth
 
 
 # ---------------------------------------------------------------------------------------------------- progress
@@ -131,6 +145,26 @@ def _align_to(odom: OdometryBatch, x0: float, y0: float, yaw0: float) -> tuple[F
     return x0 + c * dx - s * dy, y0 + s * dx + c * dy, wrap_angle(odom.yaw_enu + d)
 
 
+def course_alignment(odom: OdometryBatch, truth: TruthData) -> float | None:
+    """The rotation (rad) that turns the odometry's course over its first `COURSE_ALIGN_M` driven into the true
+    course over the same times (None on a drive shorter than that)."""
+    t0 = float(odom.t[0])
+    m = truth.t >= t0
+    tt, tx, ty = truth.t[m], truth.x_m[m], truth.y_m[m]
+    if tt.size < 2:
+        return None
+    dist = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(tx), np.diff(ty)))])
+    if dist[-1] < COURSE_ALIGN_M:
+        return None
+    t1 = float(np.interp(COURSE_ALIGN_M, dist, tt))
+    true_course = math.atan2(float(np.interp(t1, tt, ty)) - ty[0], float(np.interp(t1, tt, tx)) - tx[0])
+    dx = float(np.interp(t1, odom.t, odom.x_m)) - float(np.interp(t0, odom.t, odom.x_m))
+    dy = float(np.interp(t1, odom.t, odom.y_m)) - float(np.interp(t0, odom.t, odom.y_m))
+    if math.hypot(dx, dy) < 0.5 * COURSE_ALIGN_M:
+        return None
+    return float(wrap_angle(true_course - math.atan2(dy, dx)))
+
+
 def score_track(t: F64, x: F64, y: F64, truth: TruthData) -> dict[str, Any]:
     """Position error of a track against truth (at the track's times inside the truth span): final error and RMSE
     in metres and in % of the true path length over the same span, and the largest error."""
@@ -148,6 +182,7 @@ def score_track(t: F64, x: F64, y: F64, truth: TruthData) -> dict[str, Any]:
         "path_length_m": path,
         "final_error_pct_of_path": 100.0 * float(e[-1]) / path if path > 0 else math.nan,
         "rmse_pct_of_path": 100.0 * _rmse(e) / path if path > 0 else math.nan,
+        "max_error_pct_of_path": 100.0 * float(e.max()) / path if path > 0 else math.nan,
         "samples": int(e.size),
     }
 
@@ -174,8 +209,10 @@ def score_against_truth(
     if len(odom):
         dr: dict[str, Any] = {
             "definition": "position error |p_odometry(t) - p_truth(t)| at the odometry times; final = at the last "
-            "time, rmse over the drive; pct = 100 * error / true path length. anchored: odometry.csv as written "
-            "(first GPS fix, first heading); truth_aligned: the same track started at the true initial pose",
+            "time, rmse over the drive, max the largest; pct = 100 * error / true path length. anchored: "
+            "odometry.csv as written (first GPS fix, best initial heading); truth_aligned: the same track started at "
+            f"the true initial pose; course_aligned (the DR drift): started at the true initial position, rotated "
+            f"so that its course over the first {COURSE_ALIGN_M:g} m driven is the true one",
         }
         dr["anchored"] = score_track(odom.t, odom.x_m, odom.y_m, truth)
         dr["anchored"]["yaw_rmse_deg"] = _yaw_rmse_deg(odom.t, odom.yaw_enu, truth)
@@ -185,6 +222,11 @@ def score_against_truth(
         ax, ay, ayaw = _align_to(odom, x0, y0, yaw0)
         dr["truth_aligned"] = score_track(odom.t, ax, ay, truth)
         dr["truth_aligned"]["yaw_rmse_deg"] = _yaw_rmse_deg(odom.t, ayaw, truth)
+        course = course_alignment(odom, truth)
+        if course is not None:
+            cx, cy, cyaw = _align_to(odom, x0, y0, float(odom.yaw_enu[0]) + course)
+            dr["course_aligned"] = score_track(odom.t, cx, cy, truth)
+            dr["course_aligned"]["yaw_rmse_deg"] = _yaw_rmse_deg(odom.t, cyaw, truth)
         res["dead_reckoning"] = dr
     if trajectory is not None and len(trajectory["t"]):
         fused = score_track(trajectory["t"], trajectory["x_m"], trajectory["y_m"], truth)
@@ -212,6 +254,110 @@ def initial_yaw(heading: HeadingData | None, gps_t: F64, east: F64, north: F64) 
     return 0.0, "none (0 = east)"
 
 
+def inplane_yaw_rate(drive: Drive, vehicle: VehicleConfig, t_grid: F64) -> tuple[F64, F64] | None:
+    """The vehicle's yaw rate from both wheels' in-plane gyro axes (`speedcore.inplane_yaw_offline`, two passes:
+    docs/inplane.md), inverse-variance mean of the wheels on ``t_grid``: (yaw_rate_rad_s, variance). None
+    without accelerometer data."""
+    imu = drive.imu
+    if imu.accel_m_s2 is None or not np.isfinite(imu.accel_m_s2).any():
+        return None
+    from . import speedcore
+
+    num = np.zeros(t_grid.size)
+    den = np.zeros(t_grid.size)
+    for i, w in enumerate(WHEEL_NAMES):
+        m = imu.wheel == i
+        wheel = getattr(vehicle, w)
+        yaw, var, _est = speedcore.inplane_yaw_offline(
+            imu.t[m], imu.gyro_rad_s[m], imu.accel_m_s2[m], wheel.axle_axis, rolling_radius_m=wheel.effective_radius_m
+        )
+        ok = np.isfinite(yaw) & np.isfinite(var) & (var > 0)
+        if ok.sum() < 2:
+            continue
+        y = np.interp(t_grid, imu.t[m][ok], yaw[ok])
+        v = np.interp(t_grid, imu.t[m][ok], var[ok])
+        num += y / v
+        den += 1.0 / v
+    if not (den > 0).any():
+        return None
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(den > 0, num / den, np.nan), np.where(den > 0, 1.0 / den, np.inf)
+
+
+def drive_calibration(drive: Drive, result: OdometryOutput, vehicle: VehicleConfig, gps: GpsData,
+                      in_use: calib.Calibration, cfg: CalibrationConfig,
+                      convergence: list[list[float]] | None = None) -> dict[str, calib.Estimate]:
+    """This drive's own estimates of `calibration.ESTIMATES` (docs/calibration.md), relative to the configured
+    vehicle (``drive.vehicle``): ``result`` was computed with ``vehicle``, the configured one with ``in_use``
+    applied, so the radius scale found here multiplies the one in use. ``convergence`` receives the radius scale's
+    [t, value, sigma] as the drive went on (when the receiver gives Doppler speed)."""
+    assert gps.east_m is not None and gps.north_m is not None
+    out: dict[str, calib.Estimate] = {}
+    sl, sr = result.speeds["left"], result.speeds["right"]
+    v_right = np.interp(sl.t, sr.t, sr.speed_m_s)
+    _, applied = calib.apply(drive.vehicle, in_use, cfg)
+    s_in_use = in_use.estimates["radius_scale"].value if "radius_scale" in applied else 1.0
+    e_in_use = in_use.estimates["relative_scale"].value if "relative_scale" in applied else 0.0
+    # eq. C1 (Doppler speed), else eq. C2 (displacement)
+    found: calib.Estimate | None = None
+    if gps.speed_m_s is not None and np.isfinite(gps.speed_m_s).sum() >= 10:
+        ss = calib.SpeedScale()
+        ss.add_many(calib.wheel_speed_at(sl.t, sl.speed_m_s, v_right, gps.t), gps.speed_m_s, gps.t)
+        found = ss.estimate()
+        if convergence is not None:  # the radius scale's estimate as the drive went on (eq. C1), for the report
+            step = max(1, len(ss.history) // 400)
+            convergence += [[t, v * s_in_use, sg * s_in_use] for t, v, sg in ss.history[::step]]
+    if found is None and len(result.odom) > 1:
+        od = result.odom
+        dist = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(od.x_m), np.diff(od.y_m)))])
+        found = calib.displacement_scale(od.t, od.x_m, od.y_m, dist, gps.t, gps.east_m, gps.north_m)
+    if found is not None:
+        out["radius_scale"] = dataclasses.replace(found, value=found.value * s_in_use, sigma=found.sigma * s_in_use)
+    # eq. C3: track width and relative scale against the in-plane yaw rate
+    ip = inplane_yaw_rate(drive, vehicle, sl.t)
+    if ip is not None:
+        k = found.value if found is not None else 1.0  # measured speeds times k are true ones
+        track, rel = calib.track_and_relative_scale(sl.t, sl.speed_m_s, v_right, ip[0], ip[1], vehicle.track_width_m, k)
+        if track is not None:
+            out["track_width_m"] = track
+        if rel is not None:
+            out["relative_scale"] = dataclasses.replace(rel, value=rel.value + e_in_use)
+    # eq. C4: compass offset against the course over ground
+    h = drive.heading
+    if h is not None and len(h):
+        ct, cc = calib.course_from_positions(gps.t, gps.east_m, gps.north_m)
+        c = calib.compass_offset(h.t, h.yaw_enu, ct, cc)
+        if c is not None:
+            out["compass_offset_deg"] = c
+    return out
+
+
+def best_initial_yaw(odom: OdometryBatch, gps: GpsData, heading: HeadingData | None,
+                     compass_offset_rad: float | None, fit_m: float = ANCHOR_FIT_M) -> tuple[float, str]:
+    """Offline, the drive's best estimate of the heading at the anchor (the first fix): the dead-reckoning track
+    (anchored with any yaw) rotated onto the fixes of its first ``fit_m`` driven, or the whole drive when shorter
+    (robust 2-D alignment: the DR shape is good to about 1 %; the GPS wander makes the rotation's error about
+    3 m / half the extent), else the first compass heading less the estimated compass offset, else
+    `initial_yaw`. Returns (yaw, how it was found)."""
+    assert gps.east_m is not None and gps.north_m is not None
+    if len(odom) > 1:
+        dist = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(odom.x_m), np.diff(odom.y_m)))])
+        if dist[-1] >= ANCHOR_FIT_MIN_M:
+            fit_m = min(fit_m, float(dist[-1]))
+            t_end = float(np.interp(fit_m, dist, odom.t))
+            m = (gps.t >= odom.t[0]) & (gps.t <= t_end)
+            if m.sum() >= 10:
+                from .fusion.track import align_2d
+
+                p = np.column_stack([np.interp(gps.t[m], odom.t, odom.x_m), np.interp(gps.t[m], odom.t, odom.y_m)])
+                g = np.column_stack([gps.east_m[m], gps.north_m[m]])
+                theta, *_ = align_2d(p, g)
+                return float(wrap_angle(float(odom.yaw_enu[0]) + theta)), f"dead reckoning fitted to the fixes of the first {fit_m:.0f} m"
+    if heading is not None and len(heading) and compass_offset_rad is not None:
+        return float(wrap_angle(float(heading.yaw_enu[0]) - compass_offset_rad)), f"{heading.source} less the compass offset"
+    return initial_yaw(heading, gps.t, gps.east_m, gps.north_m)
+
+
 def _gps_utm(gps: GpsData) -> tuple[F64, F64, dict[str, Any]]:
     from .gnss import UtmProjector
 
@@ -229,15 +375,23 @@ def run_pipeline(
     filt: FilterConfig,
     origin: tuple[float, float, float],
     progress: Callable[[int, int], None] | None = None,
+    yaw_source: str = "differential",
+    seed_from: OdometryEstimator | None = None,
+    keep: list[OdometryEstimator] | None = None,
 ) -> tuple[OdometryOutput, dict[str, Any], dict[str, float]]:
-    """The daemon's estimation code over the whole drive: returns the outputs, diagnostics and sample rates."""
+    """The daemon's estimation code over the whole drive: returns the outputs, diagnostics and sample rates.
+    ``seed_from``: an earlier pass whose in-plane estimators start this one's; ``keep`` receives the estimator."""
     rates = drive.imu.sample_rate_hz()
     for w in WHEEL_NAMES:
         if not math.isfinite(rates[w]):
             raise DriveError(drive.path / "imu.csv", None, f"wheel '{w}' has fewer than 2 samples")
-    pipe = OdometryEstimator(vehicle, filt, rates)
+    pipe = OdometryEstimator(vehicle, filt, rates, yaw_source=yaw_source)
     pipe.set_origin(*origin)
-    out = pipe.run(drive.imu.t, drive.imu.wheel, drive.imu.gyro_rad_s, progress=progress)
+    if seed_from is not None:
+        pipe.seed_inplane_from(seed_from)
+    if keep is not None:
+        keep.append(pipe)
+    out = pipe.run(drive.imu.t, drive.imu.wheel, drive.imu.gyro_rad_s, drive.imu.accel_m_s2, progress=progress)
     return out, pipe.diagnostics(), rates
 
 
@@ -258,6 +412,39 @@ def run_fusion(
     traj = {k: np.asarray(res[k], dtype=np.float64) for k in ("t", "x_m", "y_m", "yaw_enu")}
     diag = res.get("diagnostics") or {}
     return traj, diag
+
+
+def densify_trajectory(traj: dict[str, F64], odom: OdometryBatch, rate_hz: float = TRAJECTORY_RATE_HZ) -> dict[str, F64]:
+    """The fused trajectory at every fix state and on a ``rate_hz`` grid between them and after the last one: each
+    pose is the previous fused state composed with the dead-reckoning increment since it, so GPS outages (tunnels,
+    garages) and the time between fixes have a pose too (interchange.md: trajectory.csv at least at 10 Hz)."""
+    ts = np.asarray(traj["t"], dtype=np.float64)
+    if ts.size == 0 or len(odom) < 2:
+        return traj
+    order = np.argsort(ts, kind="stable")
+    ts, xs, ys, yaws = ts[order], traj["x_m"][order], traj["y_m"][order], traj["yaw_enu"][order]
+    t_end = float(odom.t[-1])
+    grid = np.arange(math.ceil(ts[0] * rate_hz) / rate_hz, t_end + 1e-9, 1.0 / rate_hz)
+    t_out = np.union1d(ts, grid)
+    t_out = t_out[(t_out >= ts[0]) & (t_out <= max(t_end, float(ts[-1])))]
+    k = np.searchsorted(ts, t_out, side="right") - 1
+    dr_yaw = np.unwrap(odom.yaw_enu)
+
+    def dr(t: F64) -> tuple[F64, F64, F64]:
+        return np.interp(t, odom.t, odom.x_m), np.interp(t, odom.t, odom.y_m), np.interp(t, odom.t, dr_yaw)
+
+    xk, yk, wk = dr(ts[k])
+    xt, yt, wt = dr(np.clip(t_out, odom.t[0], odom.t[-1]))
+    c, s = np.cos(wk), np.sin(wk)
+    fwd = c * (xt - xk) + s * (yt - yk)  # the increment in the DR body frame at the state
+    left = -s * (xt - xk) + c * (yt - yk)
+    cs, sn = np.cos(yaws[k]), np.sin(yaws[k])
+    return {
+        "t": t_out,
+        "x_m": xs[k] + cs * fwd - sn * left,
+        "y_m": ys[k] + sn * fwd + cs * left,
+        "yaw_enu": wrap_angle(yaws[k] + (wt - wk)),
+    }
 
 
 def _fusion_counts(diag: dict[str, Any]) -> tuple[Any, Any]:
@@ -301,19 +488,25 @@ def process_drive(
     calibrate: bool | None = None,
     plots: bool = True,
     progress: bool | None = None,
+    calibration_file: str | Path | None = None,
+    self_calibrate: bool = True,
 ) -> dict[str, Any]:
-    """Read the drive folder and process it into ``out_dir``; returns the report (also written as report.json)."""
+    """Read the drive folder and process it into ``out_dir``; returns the report (also written as report.json).
+    ``calibration_file`` defaults to the config's ``[calibration] file`` (none without a config)."""
     t_start = time.perf_counter()
     gw = load_gateway(config) if config is not None else GatewayConfig()
     filt = gw.filter if filter_kind is None else dataclasses.replace(gw.filter, kind=filter_kind)
     fcfg = gw.fusion if mode is None else dataclasses.replace(gw.fusion, mode=mode)
     if calibrate is not None:
         fcfg = dataclasses.replace(fcfg, calibrate=calibrate)
-    drive = read_drive(drive_path)
+    if calibration_file is None and gw.calibration.file:
+        calibration_file = gw.calibration.file
+    drive = read_drive(drive_path, accel=True)
     timings = {"parse_s": time.perf_counter() - t_start}
     timings.update({f"parse_{k}": v for k, v in drive.parse_s.items()})
     return process_loaded(drive, out_dir, filt, fcfg, plots=plots, progress=progress, config=config,
-                          timings=timings, t_start=t_start)
+                          timings=timings, t_start=t_start, odometry=gw.odometry, cal_cfg=gw.calibration,
+                          calibration_file=calibration_file, self_calibrate=self_calibrate)
 
 
 def process_loaded(
@@ -326,8 +519,21 @@ def process_loaded(
     config: str | Path | None = None,
     timings: dict[str, float] | None = None,
     t_start: float | None = None,
+    odometry: OdometryConfig | None = None,
+    cal_cfg: CalibrationConfig | None = None,
+    calibration_file: str | Path | None = None,
+    self_calibrate: bool = True,
 ) -> dict[str, Any]:
-    """Process a drive already in memory (see `process_drive`)."""
+    """Process a drive already in memory (see `process_drive`).
+
+    With ``self_calibrate`` (the default) the drive calibrates the vehicle (`calibration`, docs/calibration.md):
+    starting from ``calibration_file`` when it exists (a corrupt or other vehicle's file is a note, not an error),
+    the drive's own estimates are merged in, applied to the whole drive where their sigma is below ``cal_cfg``'s
+    thresholds (offline looks ahead: speeds.csv and odometry.csv are computed again with them), the odometry is
+    anchored at the best estimate of the initial heading, and the merged calibration is written back to
+    ``calibration_file``."""
+    odometry = odometry or OdometryConfig()
+    cal_cfg = cal_cfg or CalibrationConfig()
     t_start = time.perf_counter() if t_start is None else t_start
     timings = {} if timings is None else dict(timings)
     out = Path(out_dir)
@@ -342,11 +548,58 @@ def process_loaded(
     gps_utm = dataclasses.replace(gps, east_m=east, north_m=north)  # the fixes as the fusion takes them
 
     show = progress if progress is not None else len(drive.imu) >= PROGRESS_MIN_SAMPLES
+    notes: list[str] = []
+    prior = calib.Calibration.for_vehicle(drive.vehicle)
+    file_usable = True
+    if self_calibrate and calibration_file is not None:
+        prior, warning = calib.load(calibration_file, drive.vehicle)
+        if warning:
+            notes.append(warning + " (started from the configured values; the file is left as it is)")
+            file_usable = False
+    vehicle, applied_prior = calib.apply(drive.vehicle, prior, cal_cfg) if self_calibrate else (drive.vehicle, [])
     t0 = time.perf_counter()
-    result, diag, rates = run_pipeline(drive, drive.vehicle, filt, origin, Progress("pipeline", enabled=show))
+    first: list[OdometryEstimator] = []
+    result, diag, rates = run_pipeline(drive, vehicle, filt, origin, Progress("pipeline", enabled=show),
+                                       yaw_source=odometry.yaw_source, keep=first)
     timings["pipeline_s"] = time.perf_counter() - t0
+    self_cal: dict[str, Any] | None = None
+    if self_calibrate:
+        t0 = time.perf_counter()
+        convergence: list[list[float]] = []
+        found = drive_calibration(drive, result, vehicle, gps_utm, prior, cal_cfg, convergence)
+        dist = float(np.hypot(np.diff(result.odom.x_m), np.diff(result.odom.y_m)).sum()) if len(result.odom) else 0.0
+        posterior = calib.merged(prior, found, dist)
+        vehicle, applied = calib.apply(drive.vehicle, posterior, cal_cfg)
+        yaw0, yaw_source = best_initial_yaw(result.odom, gps_utm, drive.heading,
+                                            calib.compass_offset_applied(posterior, cal_cfg))
+        origin = (origin[0], origin[1], yaw0)
+        timings["self_calibration_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        # the second pass starts the in-plane estimators from the first's (offline looks ahead)
+        result, diag, rates = run_pipeline(drive, vehicle, filt, origin, Progress("pipeline (calibrated)",
+                                           enabled=show), yaw_source=odometry.yaw_source, seed_from=first[0])
+        timings["pipeline_calibrated_s"] = time.perf_counter() - t0
+        saved = False
+        if calibration_file is not None and file_usable:
+            try:
+                calib.save(calibration_file, posterior)
+                saved = True
+            except OSError as exc:
+                notes.append(f"{calibration_file}: calibration not saved: {exc.strerror or exc}")
+        self_cal = {
+            "file": None if calibration_file is None else str(calibration_file),
+            "saved": saved,
+            "from_file": {k: e.to_json() for k, e in prior.estimates.items()},
+            "applied_from_file": applied_prior,
+            "this_drive": {k: e.to_json() for k, e in found.items()},
+            "merged": posterior.to_json(),
+            "applied": applied,
+            "thresholds": dataclasses.asdict(cal_cfg),
+            "radius_scale_convergence": convergence,
+            "vehicle": {"radius_scale_left": vehicle.left.radius_scale, "radius_scale_right": vehicle.right.radius_scale,
+                        "track_width_m": vehicle.track_width_m},
+        }
 
-    vehicle = drive.vehicle
     calibration: dict[str, Any] | None = None
     first_pass_speed: dict[str, Any] | None = None
     if fcfg.calibrate:
@@ -370,6 +623,7 @@ def process_loaded(
 
     t0 = time.perf_counter()
     trajectory, fusion_diag = run_fusion(result, gps_utm, drive.heading, fcfg, vehicle.track_width_m)
+    trajectory = densify_trajectory(trajectory, result.odom)
     timings["fusion_s"] = time.perf_counter() - t0
     fixes_used, rejected = _fusion_counts(fusion_diag)
 
@@ -392,9 +646,9 @@ def process_loaded(
             "config_file": str(config) if config is not None else None,
             "sample_rate_hz": rates,
         },
-        "notes": [f"[filter] output_rate_hz {filt.output_rate_hz:g} is above wheel '{w}''s sample rate "
-                  f"{rates[w]:.0f} Hz: outputs repeat between samples" for w in WHEEL_NAMES
-                  if filt.output_rate_hz > rates[w]],
+        "notes": notes + [f"[filter] output_rate_hz {filt.output_rate_hz:g} is above wheel '{w}''s sample rate "
+                          f"{rates[w]:.0f} Hz: outputs repeat between samples" for w in WHEEL_NAMES
+                          if filt.output_rate_hz > rates[w]],
         "utm": utm,
         "origin": {"x_m": origin[0], "y_m": origin[1], "yaw_enu": origin[2], "t_gps": float(gps.t[0]),
                    "yaw_source": yaw_source},
@@ -417,6 +671,7 @@ def process_loaded(
         "pipeline": diag,
         "fusion": fusion_diag,
         "calibration": calibration,
+        "self_calibration": self_cal,
         "gps_source": {"file": gps.source, "notes": gps.notes},
         "heading_source": None if drive.heading is None else {"file": drive.heading.source,
                                                               "notes": drive.heading.notes},

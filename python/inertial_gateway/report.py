@@ -29,7 +29,7 @@ if TYPE_CHECKING:  # pragma: no cover
 
 F64 = npt.NDArray[np.float64]
 MAX_POINTS = 20_000  # per plotted line
-PLOTS = ("trajectory.png", "speeds.png", "errors.png")
+PLOTS = ("trajectory.png", "speeds.png", "errors.png", "calibration.png")
 
 
 def _thin(*arrays: F64) -> list[F64]:
@@ -126,6 +126,27 @@ def write_report(
         ax.set_title(f"{name}: position error against truth")
         _style(ax)
         written.append(_save(fig, out, "errors.png"))
+
+    # --- self-calibration: the radius scale's estimate as the drive went on
+    sc = (report or {}).get("self_calibration") or {}
+    conv = np.asarray(sc.get("radius_scale_convergence") or [], dtype=np.float64)
+    if conv.ndim == 2 and len(conv) >= 2:
+        fig, ax = plt.subplots(figsize=(10, 3.6), dpi=110)
+        t, v, sg = conv[:, 0], conv[:, 1], conv[:, 2]
+        ax.fill_between(t, v - sg, v + sg, color="tab:blue", alpha=0.2, label="1 sigma")
+        ax.plot(t, v, color="tab:blue", lw=1.2, label="radius scale (GPS speed, eq. C1)")
+        if truth is not None and len(truth.t) > 1 and len(result.speeds["left"]):
+            b = result.speeds["left"]
+            moving = np.abs(np.interp(b.t, truth.t, truth.v_left_m_s)) > 1.0
+            if moving.any():
+                ratio = float(np.median(np.interp(b.t[moving], truth.t, truth.v_left_m_s) / b.speed_m_s[moving]))
+                scale_used = float(sc.get("vehicle", {}).get("radius_scale_left", 1.0))
+                ax.axhline(ratio * scale_used, color="black", ls="--", lw=0.8, label="truth (left wheel)")
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel("radius scale")
+        ax.set_title(f"{name}: self-calibration")
+        _style(ax)
+        written.append(_save(fig, out, "calibration.png"))
     return written
 
 

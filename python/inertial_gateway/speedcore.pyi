@@ -371,7 +371,10 @@ class WheelPipeline:
 
     ``radius_m`` is the effective rolling radius; ``noise`` any object with the three GyroNoise properties;
     ``kind`` "kf" (KalmanRate with ``q_omega``, None: the library default) or "rls" (``rls_forgetting`` per sample
-    at 1660 Hz, rescaled to ``sample_rate_hz``). Raises ParameterError for invalid settings.
+    at 1660 Hz, rescaled to ``sample_rate_hz``). With ``inplane``, the wheel runs an InPlaneYaw (defaults, rolling
+    radius ``radius_m``, flagged with this pipeline's standstill) from its first accelerometer sample on, and its
+    axle scale cos(tilt) corrects the axle rate (docs/inplane.md eq. I15). Raises ParameterError for invalid
+    settings.
     """
 
     def __new__(
@@ -387,15 +390,21 @@ class WheelPipeline:
         standstill_window_s: float = 1.0,
         standstill_threshold_rad_s: float = 0.05,
         bias_init_min_s: float = 2.0,
+        inplane: bool = False,
     ) -> Self: ...
-    def feed(self, t_s: npt.ArrayLike, gyro_rad_s: npt.ArrayLike) -> tuple[_F64, _F64, _F64, _F64]:
-        """Samples (t (N,) s, gyro (N, 3) rad/s); samples whose time does not increase or with non-finite values
-        are dropped. Returns the outputs completed: (t, omega_rad_s, bias_rad_s, speed_m_s). ParameterError if the
-        lengths differ."""
+    def feed(
+        self, t_s: npt.ArrayLike, gyro_rad_s: npt.ArrayLike, accel_m_s2: npt.ArrayLike | None = None
+    ) -> tuple[_F64, _F64, _F64, _F64]:
+        """Samples (t (N,) s, gyro (N, 3) rad/s, accelerometer (N, 3) m/s^2 with NaN rows where none, or None);
+        samples whose time does not increase or with non-finite time or gyro are dropped. Returns the outputs
+        completed: (t, omega_rad_s, bias_rad_s, speed_m_s). ParameterError if the lengths differ."""
     def diagnostics(self) -> dict[str, Any]:
         """Counters: samples, dropped, t_first_s, t_last_s, gaps, gap_lost_s, long_gaps, long_gaps_held_s,
         long_gap_list, standstill_samples, standstill_runs, standstill_run_list, bias_rad_s (None: never re-seeded),
-        bias_reseeds, bias_reseed_list, outputs, outputs_skipped_gap; settings: sample_rate_hz,
+        bias_reseeds, bias_reseed_list, outputs, outputs_skipped_gap, accel_samples (finite accelerometer rows);
+        inplane: None (no in-plane estimator yet) or {locked, tilt_rad, axle_scale, mount_radius_m, mount_offset_m,
+        gyro_bias_rad_s, accel_bias_m_s2, axle_bias_rad_s, rate_scale_error, noise_rad_s, accel_noise_m_s2, samples,
+        saturated, standstill_samples, relocks} (InPlaneYaw's properties); settings: sample_rate_hz,
         rls_forgetting_per_sample (None for "kf"), window_n. Lists hold at most MAX_LISTED [a, b] pairs."""
     @property
     def rls_forgetting_per_sample(self) -> float | None:
@@ -404,25 +413,61 @@ class WheelPipeline:
 @final
 class OdometryPipeline:
     """Both wheels (copies of two fresh WheelPipeline objects, same output rate) and dead reckoning (eq. 16) on the
-    common grid t_j = j / output rate."""
+    common grid t_j = j / output rate.
 
-    def __new__(cls, left: WheelPipeline, right: WheelPipeline, track_width_m: float) -> Self: ...
+    ``yaw_source`` (docs/inplane.md eqs. I16-I22): "differential" is eq. 16 (the wheels run no in-plane
+    estimator); "auto" combines both wheels' in-plane yaw rates and the differential corrected by the wheels'
+    relative scale (fitted online against the in-plane rate while rolling) by inverse variances; "inplane" uses the
+    in-plane rates alone (the corrected differential in steps without them). For "auto" and "inplane" a wheel built
+    without ``inplane`` gets the in-plane estimator; until the first in-plane rate the heading is eq. 16 bit for
+    bit. ``speed_noise_m_s_rthz``: white noise density of one wheel's speed (the differential's own variance);
+    ``relative_scale_sigma`` and ``yaw_gain_sigma``: prior sigmas of the fit; ``scale_time_s``: its memory in
+    seconds of rolling; ``error_correlation_s``: correlation time of the in-plane rate errors (a step weighs
+    step / this); ``min_speed_m_s``: the fit runs above this speed. ParameterError for invalid settings."""
+
+    def __new__(
+        cls,
+        left: WheelPipeline,
+        right: WheelPipeline,
+        track_width_m: float,
+        yaw_source: str = "differential",
+        speed_noise_m_s_rthz: float = 0.003,
+        relative_scale_sigma: float = 0.01,
+        yaw_gain_sigma: float = 0.05,
+        scale_time_s: float = 600.0,
+        error_correlation_s: float = 1.0,
+        min_speed_m_s: float = 1.0,
+    ) -> Self: ...
     def feed(
-        self, t_s: npt.ArrayLike, wheel_index: npt.ArrayLike, gyro_rad_s: npt.ArrayLike
+        self,
+        t_s: npt.ArrayLike,
+        wheel_index: npt.ArrayLike,
+        gyro_rad_s: npt.ArrayLike,
+        accel_m_s2: npt.ArrayLike | None = None,
     ) -> tuple[
-        tuple[_F64, _F64, _F64, _F64], tuple[_F64, _F64, _F64, _F64], tuple[_F64, _F64, _F64, _F64, _F64, _F64, _F64, _F64]
+        tuple[_F64, _F64, _F64, _F64],
+        tuple[_F64, _F64, _F64, _F64],
+        tuple[_F64, _F64, _F64, _F64, _F64, _F64, _F64, _F64, _F64, _F64],
     ]:
-        """Interleaved samples of both wheels (``wheel_index`` uint8: 0 left, 1 right). Returns what they completed:
-        left and right speeds as (t, omega_rad_s, bias_rad_s, speed_m_s) and odometry as (t, x_m, y_m, yaw_enu,
-        v_m_s, yaw_rate_rad_s, s_left_m, s_right_m). ParameterError (nothing processed) if the lengths differ or
-        a wheel index is not 0 or 1. The GIL is released for batches of 4096 samples or more."""
+        """Interleaved samples of both wheels (``wheel_index`` uint8: 0 left, 1 right; accelerometer (N, 3) m/s^2
+        with NaN rows where none, or None). Returns what they completed: left and right speeds as (t, omega_rad_s,
+        bias_rad_s, speed_m_s) and odometry as (t, x_m, y_m, yaw_enu, v_m_s, yaw_rate_rad_s, s_left_m, s_right_m,
+        yaw_rate_var, yaw_var): the variance of each step's yaw rate ((rad/s)^2, infinite on frozen steps) and the
+        heading variance accumulated since the origin (rad^2). ParameterError (nothing processed) if the lengths
+        differ or a wheel index is not 0 or 1. The GIL is released for batches of 4096 samples or more."""
     def set_origin(self, x_m: float, y_m: float, yaw_enu: float) -> None:
         """Anchor dead reckoning at this pose (before any output: the start; afterwards: replaces the pose)."""
+    def seed_inplane_from(self, other: OdometryPipeline) -> None:
+        """Start both wheels' in-plane estimators from what ``other``'s have learnt (tilt leak, mount, biases,
+        noise): the second pass of an offline drive then has them from its first sample."""
     def wheel_diagnostics(self, index: int) -> dict[str, Any]:
         """One wheel's counters (0 left, 1 right), as WheelPipeline.diagnostics."""
     def diagnostics(self) -> dict[str, Any]:
         """Odometry counters: outputs, held_outputs [left, right] (grid points beyond a wheel's last sample),
-        frozen_steps (both increments dropped: long gap or silent wheel), pose [x, y, yaw], origin [x, y, yaw]."""
+        frozen_steps (both increments dropped: long gap or silent wheel), pose [x, y, yaw], origin [x, y, yaw];
+        heading: {yaw_source, inplane_seen, relative_scale (the right wheel's distance over the left's, less 1),
+        relative_scale_sigma, yaw_gain_error (the differential reads 1 + this times the yaw rate), inplane_steps,
+        corrected_differential_steps, fit_steps}."""
     @property
     def pose(self) -> tuple[float, float, float]:
         """Current dead-reckoned pose (x_m, y_m, yaw_enu)."""
@@ -485,7 +530,8 @@ _OdometryRow: TypeAlias = tuple[
 class WheelStream:
     """The daemon's wheel path per serial chunk (crates/speedcore/src/stream.rs): frame decoder, one clock mapper
     per wheel node (ClockSync defaults, min step 1 us), gap/reset/status bookkeeping, and ``pipeline`` fed with
-    both wheels' samples on every chunk. ``pipeline`` is shared, not copied: its owner keeps anchoring it
+    both wheels' samples on every chunk, accelerometer included (IMU packets; NaN rows for GYRO packets), so that an
+    "auto" or "inplane" pipeline takes its heading from the in-plane yaw rates. ``pipeline`` is shared, not copied: its owner keeps anchoring it
     (set_origin) and reading its diagnostics. Samples of other nodes are counted (``unknown_node_samples``), not
     fed. ``publish_batch_s`` > 0 holds the outputs until a chunk completes one at least that much sample time
     after the previous release. Outputs are a pure function of the (t_host, bytes) sequence."""

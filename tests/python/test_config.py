@@ -14,7 +14,7 @@ ROOT = Path(__file__).resolve().parents[2]
 def test_example_config_is_valid_and_complete() -> None:
     cfg = config.load_gateway(ROOT / "config" / "gateway.example.toml")
     assert cfg.vehicle.left.axle_axis == "+z" and cfg.vehicle.right.axle_axis == "-z"
-    assert cfg.zenoh.listen == ("tcp/0.0.0.0:7447",)
+    assert cfg.zenoh.listen == ("tcp/127.0.0.1:7447",)
     assert cfg.filter.kind == "kf" and cfg.fusion.mode == "online"
 
 

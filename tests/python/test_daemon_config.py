@@ -104,10 +104,10 @@ def test_zenoh_config_from_gateway_keys() -> None:
     assert json.loads(conf.get_json("transport/link/tx/queue/congestion_control/drop/wait_before_drop")) == 50
     # a client does not get the default listen endpoint
     assert "0.0.0.0:7447" not in conf.get_json("listen/endpoints")
-    # the default is a peer listening on TCP 7447 on every interface
+    # the default is a peer listening on TCP 7447 on loopback only (issue 14: other interfaces need TLS)
     default = build_zenoh_config(parse_gateway({}).zenoh)
     assert json.loads(default.get_json("mode")) == "peer"
-    assert json.loads(default.get_json("listen/endpoints")) == ["tcp/0.0.0.0:7447"]
+    assert json.loads(default.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
 
 
 def test_zenoh_config_file_is_the_base_and_gateway_keys_override(tmp_path: Path) -> None:

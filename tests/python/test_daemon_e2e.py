@@ -59,6 +59,9 @@ diagnostics_period_s = 0.5
 enabled = {"true" if record else "false"}
 dir = "{tmp / "rec"}"
 chunk_s = 0.5
+[calibration]
+file = "calibration.json"
+save_period_s = 2.0
 [logging]
 level = "info"
 """
@@ -301,6 +304,13 @@ def test_daemon_end_to_end(tmp_path: Path) -> None:
         logs = [json.loads(line) for line in stderr if line.startswith("{")]
         msgs = {rec["msg"] for rec in logs}
         assert {"gateway running", "serial port lost", "serial port open", "gateway stopped"} <= msgs, msgs
+
+    # -------------------------------------------------------------------- the calibration file, saved atomically
+    # (relative to the config file) from the RMC Doppler speeds against the wheels: the feeder's wheels read true
+    kept = json.loads((tmp_path / "calibration.json").read_text())
+    assert kept["vehicle"]["name"] == "e2e"
+    assert abs(kept["estimates"]["radius_scale"]["value"] - 1.0) < 0.01, kept
+    assert [p.name for p in tmp_path.glob(".calibration.json.*")] == []
 
     # -------------------------------------------------------------------- replay reproduces the outputs bit for bit
     from inertial_gateway.recording import replay

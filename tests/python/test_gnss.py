@@ -107,11 +107,15 @@ def test_sirf_log_and_hdt() -> None:
     out = p.feed(crlf(SIRF_GGA, SIRF_RMC, HDT_CLASSIC), t_host=utc(2011, 5, 28, 9, 28))
     fix, hdg = out
     assert isinstance(fix, GnssFix) and fix.source == "GGA"
-    assert fix.t_utc_s == utc(2011, 5, 28, 9, 27, 50)  # GGA-only so far: dated from the host clock
+    assert fix.t_utc_s is None  # the GGA came before the stream's first date (the RMC after it): no time
     assert fix.lat_deg == pytest.approx(53 + 21.6802 / 60) and fix.lon_deg == pytest.approx(-(6 + 30.3372 / 60))
     assert (fix.num_sv, fix.hdop, fix.alt_m) == (8, 1.03, 61.7)
+    assert fix.valid and fix.usable  # a measurement all the same: consumers time it by its arrival
     assert isinstance(hdg, Heading) and hdg.source == "HDT"
     assert hdg.yaw_enu == pytest.approx(math.radians(90 - 123.456))
+    # the RMC dated the stream: the next GGA has its time
+    (f2,) = p.feed(crlf(sentence("GPGGA,092751.000,5321.6802,N,00630.3372,W,1,8,1.03,61.7,M,55.2,M,,")))
+    assert isinstance(f2, GnssFix) and f2.t_utc_s == utc(2011, 5, 28, 9, 27, 51)
 
 
 @pytest.mark.parametrize("talker", ["GP", "GN", "GL", "GA", "GB", "BD"])
@@ -273,20 +277,68 @@ def test_chunk_split_invariance() -> None:
         assert got == ref
 
 
-def test_gga_only_date_from_host_clock_and_midnight() -> None:
+def test_undated_gga_has_no_time_whatever_the_host_clock() -> None:
     gga_late = sentence("GPGGA,235959.90,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,")
     gga_next = sentence("GPGGA,000000.40,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,")
-    # host clock already past midnight when the last fix of the day arrives
+    rmc_nodate = sentence("GPRMC,000000.60,A,4807.038,N,01131.000,E,022.4,084.4,,003.1,W")
+    # a GGA-only stream (and an RMC without its date field) never takes the host's date
+    for t_host in (None, 0.0, utc(2024, 5, 1, 0, 0, 0, us=300_000)):
+        p = GnssParser("nmea")
+        out = p.feed(crlf(gga_late, gga_next, rmc_nodate), t_host=t_host)
+        assert [r.t_utc_s for r in out if isinstance(r, GnssFix)] == [None, None]
+        assert all(isinstance(r, GnssFix) and r.usable for r in out)
+    # ZDA dates the stream; across midnight the day follows on
     p = GnssParser("nmea")
-    (f1,) = p.feed(crlf(gga_late), t_host=utc(2024, 5, 1, 0, 0, 0, us=300_000))
-    (f2,) = p.feed(crlf(gga_next), t_host=utc(2024, 5, 1, 0, 0, 0, us=800_000))
-    assert isinstance(f1, GnssFix) and isinstance(f2, GnssFix)
-    assert f1.t_utc_s == pytest.approx(utc(2024, 4, 30, 23, 59, 59, us=900_000))
-    assert f2.t_utc_s == pytest.approx(utc(2024, 5, 1, 0, 0, 0, us=400_000))
-    # a fixed date given to the parser wins over the host clock
+    (f0,) = p.feed(crlf(gga_late))
+    assert isinstance(f0, GnssFix) and f0.t_utc_s is None
+    assert p.feed(crlf(sentence("GPZDA,235959.95,30,04,2024,00,00"))) == []
+    (f1,) = p.feed(crlf(gga_next))
+    assert isinstance(f1, GnssFix) and f1.t_utc_s == pytest.approx(utc(2024, 5, 1, 0, 0, 0, us=400_000))
+    assert p.stats["sentences_ok"] == 3 and p.stats["unsupported"] == 0
+    # an RMC with its date, then GGAs across midnight
+    p = GnssParser("nmea")
+    rmc = sentence("GPRMC,235959.80,A,4807.038,N,01131.000,E,022.4,084.4,300424,003.1,W")
+    out = p.feed(crlf(rmc, gga_late, gga_next))
+    assert [r.t_utc_s for r in out if isinstance(r, GnssFix)] == pytest.approx(
+        [
+            utc(2024, 4, 30, 23, 59, 59, us=800_000),
+            utc(2024, 4, 30, 23, 59, 59, us=900_000),
+            utc(2024, 5, 1, 0, 0, 0, us=400_000),
+        ]
+    )
+    # a fixed date given to the parser dates the fixes before the first dated sentence
     p = GnssParser("nmea", date=dt.date(2020, 2, 29))
     (f,) = p.feed(crlf(gga_late), t_host=0.0)
     assert isinstance(f, GnssFix) and f.t_utc_s == pytest.approx(utc(2020, 2, 29, 23, 59, 59, us=900_000))
+    # a ZDA with an impossible date is malformed and dates nothing
+    p = GnssParser("nmea")
+    (f,) = p.feed(crlf(sentence("GPZDA,120000.00,31,02,2024,00,00"), gga_late))
+    assert p.stats["malformed"] == 1 and isinstance(f, GnssFix) and f.t_utc_s is None
+
+
+@pytest.mark.parametrize("quality", range(9))
+def test_gga_quality_6_7_8_are_not_measurements(quality: int) -> None:
+    gga = sentence(f"GPGGA,123519,4807.038,N,01131.000,E,{quality},08,0.9,545.4,M,46.9,M,,")
+    (fix,) = GnssParser("nmea", date=dt.date(1994, 3, 23)).feed(crlf(gga))
+    assert isinstance(fix, GnssFix) and fix.fix_quality == quality
+    assert fix.valid == (quality > 0)  # a position is there ...
+    assert fix.usable == (quality in (1, 2, 3, 4, 5))  # ... but 6 estimated, 7 manual, 8 simulator are not fixes
+    assert fix.to_dict()["usable"] == fix.usable  # decode shows it
+
+
+@pytest.mark.parametrize(("mode", "quality", "usable"), [
+    ("A", 1, True), ("D", 2, True), ("P", 3, True), ("R", 4, True), ("F", 5, True),
+    ("E", 6, False), ("M", 7, False), ("S", 8, False), ("N", 0, False),
+])  # fmt: skip
+def test_rmc_modes_e_m_s_n_are_not_measurements(mode: str, quality: int, usable: bool) -> None:
+    rmc = sentence(f"GPRMC,092750.000,A,5321.6802,N,00630.3372,W,0.02,31.66,280511,,,{mode}")
+    (fix,) = GnssParser("nmea").feed(crlf(rmc))
+    assert isinstance(fix, GnssFix) and fix.source == "RMC"
+    assert (fix.fix_quality, fix.usable) == (quality, usable)
+    assert fix.t_utc_s == utc(2011, 5, 28, 9, 27, 50)
+    # status V (void) is no fix whatever the mode
+    (void,) = GnssParser("nmea").feed(crlf(sentence(f"GPRMC,092750.000,V,5321.6802,N,00630.3372,W,,,280511,,,{mode}")))
+    assert isinstance(void, GnssFix) and void.fix_quality == 0 and not void.usable
 
 
 def test_comments_and_time_prefixed_log() -> None:

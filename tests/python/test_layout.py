@@ -14,10 +14,10 @@ PACKAGE = Path(__file__).resolve().parents[2] / "python" / "inertial_gateway"
 
 # the layers, lowest first; a module may import its own layer and those below it
 LAYERS: list[set[str]] = [
-    {"speedcore", "config", "messages", "timesync", "gnss", "pipeline", "diagnostics", "interchange"},
-    {"fusion", "core"},
+    {"speedcore", "config", "security", "messages", "timesync", "gnss", "pipeline", "diagnostics", "interchange"},
+    {"fusion", "calibration", "core"},
     {"capture", "recording", "processing", "report", "sim"},
-    {"zenoh_io", "client", "daemon"},
+    {"zenoh_io", "client", "ros2", "foxglove", "daemon"},
     {"commands", "cli", "__main__"},
 ]
 

@@ -1,5 +1,6 @@
 """The estimation pipeline (pipeline.py) on the real speedcore estimators: chunking invariance, standstill bias
-initialisation, both rate filters, the output grid, radio gaps, and the sample rate taken from the data.
+initialisation, both rate filters, the output grid, radio gaps, the sample rate taken from the data, and the heading
+from the in-plane yaw rates (issue 12).
 
 Drives: the real WID trial-10 drive (120 Hz), seeded simulated drives (sim.simulate, 1660 Hz, with radio losses),
 and small synthetic wheels generated here where a test needs a bias or a gap it controls exactly."""
@@ -18,6 +19,7 @@ from inertial_gateway.interchange import read_imu
 from inertial_gateway.pipeline import (
     GAP_BRIDGE_S,
     SILENT_WHEEL_S,
+    OdometryBatch,
     OdometryEstimator,
     OdometryOutput,
     SpeedBatch,
@@ -182,7 +184,11 @@ def test_kf_and_rls_both_track_the_simulated_wheel_speeds(short_sim: sim.Drive) 
             b = out.speeds[w]
             vt = np.interp(b.t, short_sim.truth_t, v_true)
             moving = vt > 0.1
-            rmse = float(np.sqrt(np.mean((b.speed_m_s - vt) ** 2)))
+            # the simulated tyre rolls 2.7 % below its nominal radius and the gyro has its own scale error: a
+            # static scale that the self-calibration finds (docs/calibration.md); the filter's tracking is the rest
+            scale = float(np.dot(vt, b.speed_m_s) / np.dot(b.speed_m_s, b.speed_m_s))
+            assert 0.95 < scale < 1.0
+            rmse = float(np.sqrt(np.mean((scale * b.speed_m_s - vt) ** 2)))
             mean_speed = float(vt[moving].mean())
             got[(kind, w)] = (rmse, b.speed_m_s)
             # measured: KF 0.2 %, RLS (forgetting 0.99: 60 ms memory) 0.3 % of the mean speed
@@ -254,7 +260,9 @@ def test_a_long_radio_gap_is_reported_and_holds_distance_without_inventing_a_tur
     ref = OdometryEstimator(short_sim.vehicle, FilterConfig(), short_sim.rate_hz).feed(imu.t, imu.wheel, imu.gyro_rad_s)
     k = int(np.searchsorted(od.t, 9.0))
     assert ref.odom.t[k] == od.t[k]
-    assert abs(od.yaw_enu[k] - ref.odom.yaw_enu[k]) < 0.01
+    # (the reference's own differential drifts over those 2.7 m: the simulated wheels differ in scale by up to 0.5 %,
+    # 2.7 x 0.005 / 0.555 = 0.024 rad)
+    assert abs(od.yaw_enu[k] - ref.odom.yaw_enu[k]) < 0.03
     lag = math.hypot(ref.odom.x_m[k] - od.x_m[k], ref.odom.y_m[k] - od.y_m[k])
     assert 2.4 < lag < 3.0
 
@@ -338,3 +346,116 @@ def test_bad_input_is_refused() -> None:
         WheelEstimator("left", WheelConfig(), FilterConfig(), 0.0)
     assert len(SpeedBatch.empty("left")) == 0
     assert math.isfinite(pipe.diagnostics()["odometry"]["track_width_m"])
+
+
+# ---------------------------------------------------------------------------------------------- heading (issue 12)
+
+
+def _drift_from_50_m(odom: OdometryBatch, truth: np.ndarray) -> float:
+    """Max position error / distance travelled from 50 m on (%), the DR track started at the truth's position and
+    turned so that its chord over the first 2-10 m of travel has the truth track's direction (docs/inplane.md)."""
+    tx, ty = (np.interp(odom.t, truth["t"], truth[c]) for c in ("x", "y"))
+    dist = np.r_[0.0, np.cumsum(np.hypot(np.diff(tx), np.diff(ty)))]
+    i0, i1 = int(np.argmax(dist > 2.0)), int(np.argmax(dist > 10.0))
+    dx, dy = odom.x_m - odom.x_m[0], odom.y_m - odom.y_m[0]
+    off = math.atan2(ty[i1] - ty[i0], tx[i1] - tx[i0]) - math.atan2(dy[i1] - dy[i0], dx[i1] - dx[i0])
+    x = tx[0] + math.cos(off) * dx - math.sin(off) * dy
+    y = ty[0] + math.sin(off) * dx + math.cos(off) * dy
+    m = dist >= 50.0
+    return float(100.0 * np.max(np.hypot(x - tx, y - ty)[m] / dist[m]))
+
+
+@pytest.mark.parametrize("name", ["wid-trial10", "wid-trial10-rim"])
+def test_inplane_heading_removes_the_differential_drift_on_the_real_drives(real_drive: Path, name: str) -> None:
+    """Issue 12: yaw_source auto (in-plane yaw rates of both wheels and the scale-corrected differential) against
+    eq. 16's (v_R - v_L) / track, radius 0.292 m; without accelerometer, auto gives eq. 16 bit for bit."""
+    from inertial_gateway.interchange import read_drive
+
+    path = real_drive.parent / name
+    drv = read_drive(path, accel=True)
+    assert drv.imu.accel_m_s2 is not None
+    scale = 0.292 / 0.30
+    veh = dataclasses.replace(
+        drv.vehicle,
+        left=dataclasses.replace(drv.vehicle.left, radius_scale=scale),
+        right=dataclasses.replace(drv.vehicle.right, radius_scale=scale),
+    )
+    truth = np.genfromtxt(path / "truth.csv", delimiter=",", names=True)
+    rates = drv.imu.sample_rate_hz()
+    imu = drv.imu
+
+    diff = OdometryEstimator(veh, FilterConfig(), rates, yaw_source="differential")
+    od_diff = diff.run(imu.t, imu.wheel, imu.gyro_rad_s, imu.accel_m_s2).odom
+    auto = OdometryEstimator(veh, FilterConfig(), rates, yaw_source="auto")
+    out = auto.run(imu.t, imu.wheel, imu.gyro_rad_s, imu.accel_m_s2)
+    od = out.odom
+    d_diff, d_auto = _drift_from_50_m(od_diff, truth), _drift_from_50_m(od, truth)
+    assert d_diff > 5.0, d_diff  # 10-12 %: the wheels' relative scale
+    assert d_auto < 1.5, d_auto  # about 1 %
+    # the heading's uncertainty: finite variances, the accumulated one growing
+    assert np.all(np.isfinite(od.yaw_rate_var) & (od.yaw_rate_var > 0))
+    assert np.all(np.diff(od.yaw_var) >= 0) and od.yaw_var[-1] > 0
+    diag = auto.diagnostics()
+    heading = diag["odometry"]["heading"]
+    assert heading["yaw_source"] == "auto" and heading["inplane_seen"] and heading["fit_steps"] > 3000
+    assert abs(heading["relative_scale"]) < 0.01
+    for w in ("left", "right"):
+        ip = diag["wheels"][w]["inplane"]
+        assert ip["locked"] and ip["saturated"] == 0 and 0.99 < ip["axle_scale"] <= 1.0
+        assert diag["wheels"][w]["accel_samples"] == diag["wheels"][w]["samples"]
+    assert "inplane" not in diff.diagnostics()["wheels"]["left"]  # differential: the diagnostics of eq. 16
+
+    # without accelerometer: eq. 16, bit for bit (every column)
+    plain = OdometryEstimator(veh, FilterConfig(), rates, yaw_source="auto").run(imu.t, imu.wheel, imu.gyro_rad_s)
+    for c in ("t", "x_m", "y_m", "yaw_enu", "v_m_s", "yaw_rate_rad_s", "s_left_m", "s_right_m", "yaw_rate_var"):
+        assert np.array_equal(getattr(plain.odom, c), getattr(od_diff, c)), c
+    # chunked feeding with the accelerometer gives the same arrays
+    many = OdometryEstimator(veh, FilterConfig(), rates, yaw_source="auto")
+    rng = np.random.default_rng(3)
+    outs, i = [], 0
+    while i < len(imu):
+        n = int(rng.integers(1, 300))
+        outs.append(many.feed(imu.t[i : i + n], imu.wheel[i : i + n], imu.gyro_rad_s[i : i + n],
+                              imu.accel_m_s2[i : i + n]))
+        i += n
+    _assert_outputs_equal(out, OdometryOutput.concat(outs))
+    assert np.array_equal(OdometryOutput.concat(outs).odom.yaw_var, od.yaw_var)
+
+
+def test_odometry_batch_heading_columns_default_to_nan_and_follow_concat_and_slice() -> None:
+    cols = [np.arange(4.0) + k for k in range(8)]
+    b = OdometryBatch(*cols)
+    assert [f.name for f in dataclasses.fields(b)][-1] == "s_right_m"  # the pose columns only
+    assert np.isnan(b.yaw_rate_var).all() and np.isnan(b.yaw_var).all() and b.yaw_var.shape == (4,)
+    c = OdometryBatch(*cols, yaw_rate_var=np.full(4, 2.0), yaw_var=np.arange(4.0))
+    j = OdometryBatch.concat([b, c])
+    assert len(j) == 8 and np.isnan(j.yaw_var[:4]).all() and np.array_equal(j.yaw_var[4:], np.arange(4.0))
+    s = j.slice(5, 7)
+    assert np.array_equal(s.yaw_rate_var, [2.0, 2.0]) and np.array_equal(s.yaw_var, [1.0, 2.0])
+    assert len(OdometryBatch.empty().yaw_var) == 0
+    with pytest.raises(ValueError, match="yaw_source"):
+        OdometryEstimator(VehicleConfig(), FilterConfig(), 1660.0, yaw_source="gyro")
+    with pytest.raises(ValueError, match="accel_m_s2"):
+        OdometryEstimator(VehicleConfig(), FilterConfig(), 1660.0, yaw_source="auto").feed(
+            np.array([1.0]), np.array([0]), np.zeros((1, 3)), np.zeros((2, 3)))
+
+
+def test_a_wheel_estimator_with_inplane_corrects_its_axle_rate_by_the_tilt(real_drive: Path) -> None:
+    """The rim sensor of the right wheel sits 5.2 deg off the axle: its in-plane estimator finds the tilt, and the
+    wheel's speed is its axle rate over cos(tilt) (eq. I15) once the tilt is known."""
+    from inertial_gateway.interchange import read_drive
+
+    drv = read_drive(real_drive.parent / "wid-trial10-rim", accel=True)
+    assert drv.imu.accel_m_s2 is not None
+    m = drv.imu.wheel == 1
+    t, g, a = drv.imu.t[m], drv.imu.gyro_rad_s[m], drv.imu.accel_m_s2[m]
+    wheel, rate = drv.vehicle.right, drv.imu.sample_rate_hz()["right"]
+    plain = WheelEstimator("right", wheel, FilterConfig(), rate).feed(t, g, a)  # the accelerometer is ignored
+    est = WheelEstimator("right", wheel, FilterConfig(), rate, inplane=True)
+    out = est.feed(t, g, a)
+    ip = est.diagnostics()["inplane"]
+    assert ip["locked"] and abs(math.degrees(ip["tilt_rad"]) - 5.2) < 0.5, ip
+    late = (out.t > out.t[-1] - 20.0) & (np.abs(plain.speed_m_s) > 2.0)
+    ratio = out.speed_m_s[late] / plain.speed_m_s[late]
+    assert np.allclose(ratio, 1.0 / ip["axle_scale"], rtol=2e-4), (ratio.min(), ratio.max(), ip["axle_scale"])
+    assert "inplane" not in WheelEstimator("right", wheel, FilterConfig(), rate).diagnostics()

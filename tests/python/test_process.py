@@ -9,6 +9,7 @@ import io
 import json
 import math
 import shutil
+import types
 from pathlib import Path
 
 import numpy as np
@@ -32,16 +33,7 @@ def _rows(path: Path) -> list[list[str]]:
 
 def _sim_drive(d: sim.SimulatedDrive) -> interchange.Drive:
     """An in-memory drive (interchange data) from a simulated one, without the CSV round trip."""
-    ok = d.gps_fix != 0
-    return interchange.Drive(
-        path=Path(f"sim-{d.scenario}-{d.seed}"),
-        vehicle=d.vehicle,
-        imu=interchange.ImuData(d.imu.t, d.imu.wheel, d.imu.gyro_rad_s),
-        gps=interchange.GpsData(d.gps_t[ok], d.gps_lat[ok], d.gps_lon[ok], d.gps_alt[ok], d.gps_fix[ok], d.gps_hdop[ok],
-                          source="sim", rows_no_fix=int((~ok).sum())),
-        heading=interchange.HeadingData(d.heading_t, d.heading_yaw_enu, source="sim"),
-        truth=interchange.TruthData(d.truth_t, d.truth_x, d.truth_y, d.truth_yaw, d.truth_v_left, d.truth_v_right),
-    )
+    return d.as_drive()
 
 
 @pytest.fixture(scope="module")
@@ -83,11 +75,13 @@ def test_real_drive_processes_end_to_end(real_drive: Path, real_out: tuple[Path,
         r = np.array([[float(x[0]), float(x[4]), float(x[2])] for x in rows[1:] if x[1] == w])
         assert 11600 < len(r) < 11800
         assert np.allclose(np.diff(r[:, 0]), 0.01, atol=1e-6)
-        assert np.allclose(r[:, 1], r[:, 2] * 0.30, atol=2e-6)  # speed = omega * radius
+        radius = 0.30 * report["settings"]["vehicle"][w]["radius_scale"]  # the relative scale is applied
+        assert np.allclose(r[:, 1], r[:, 2] * radius, atol=2e-6)  # speed = omega * radius
         vt = np.interp(r[:, 0], truth.t, v_true)
-        assert np.sqrt(np.mean((r[:, 1] * REAL_RADIUS_RTK_M / 0.30 - vt) ** 2)) < 0.03  # measured 0.024
+        assert np.sqrt(np.mean((r[:, 1] * REAL_RADIUS_RTK_M / radius - vt) ** 2)) < 0.03  # measured 0.024
 
-    # odometry.csv starts at the first GPS fix (UTM 36N) with the first heading
+    # odometry.csv starts at the first GPS fix (UTM 36N) with the best estimate of the initial heading: the
+    # dead reckoning of the first 100 m fitted to the fixes (the first compass heading is 43 deg off)
     odo = _rows(out / "odometry.csv")
     assert odo[0] == ["t", "x", "y", "yaw"]
     gps = _rows(real_drive / "gps.csv")
@@ -95,8 +89,14 @@ def test_real_drive_processes_end_to_end(real_drive: Path, real_out: tuple[Path,
         float(gps[1][2]), float(gps[1][1])
     )
     assert abs(float(odo[1][1]) - e0) < 1e-3 and abs(float(odo[1][2]) - n0) < 1e-3
-    yaw0 = float(_rows(real_drive / "heading.csv")[1][1])
-    assert abs(float(odo[1][3]) - yaw0) < 1e-5
+    assert report["origin"]["yaw_source"].startswith("dead reckoning fitted to the fixes")
+    assert abs(float(odo[1][3]) - report["origin"]["yaw_enu"]) < 1e-5
+    o = np.array([[float(v) for v in row] for row in odo[1:]])
+    track = types.SimpleNamespace(t=o[:, 0], x_m=o[:, 1], y_m=o[:, 2], yaw_enu=o[:, 3])
+    turn = processing.course_alignment(track, truth)  # odometry.csv's course over the first 20 m against truth's
+    assert turn is not None and abs(turn) < math.radians(3.0)
+    compass0 = float(_rows(real_drive / "heading.csv")[1][1])
+    assert abs(math.remainder(compass0 - float(odo[1][3]), 2 * math.pi)) > math.radians(30.0)
     assert len(odo) - 1 >= 100 * 116
     traj = _rows(out / "trajectory.csv")
     assert traj[0] == ["t", "x", "y", "yaw"] and len(traj) - 1 >= 0.95 * 585
@@ -124,7 +124,8 @@ def test_real_drive_paper_mode_and_calibration_report(real_drive: Path, real_out
     if cal["applied"]:
         assert acc["speed"]["left"]["rmse_m_s"] < base["left"]["rmse_m_s"]
     else:  # 190 m of consumer-grade GPS does not pin a radius to 0.5 %: reported, not applied
-        assert report["settings"]["vehicle"]["left"]["radius_scale"] == 1.0
+        assert report["settings"]["vehicle"]["left"]["radius_scale"] == (
+            report["self_calibration"]["vehicle"]["radius_scale_left"])
         assert abs(acc["speed"]["left"]["rmse_m_s"] - base["left"]["rmse_m_s"]) < 0.002
     assert not (tmp_path / "report.html").exists()
 
@@ -132,39 +133,29 @@ def test_real_drive_paper_mode_and_calibration_report(real_drive: Path, real_out
 # ---------------------------------------------------------------------------------------------- simulated drives
 
 
-def test_husky_loop_accuracy_targets() -> None:
-    """The paper's test: the 250 m Husky loop at 1660 Hz, dead reckoning started at the true pose.
+def test_husky_loop_accuracy_targets(tmp_path: Path) -> None:
+    """The paper's test, on a simulated Husky loop (252 m at 1660 Hz) with every sensor error at least as bad as the
+    real ones (issue 12: tyres 2.7 % below nominal, gyro scales 0.3 %, axle tilt, an off-centre mount), processed
+    as a user does: self-calibration from the drive's GPS (Doppler speed), in-plane heading, best initial heading.
+    Targets: wheel speed RMSE within 1 % of the mean speed; dead-reckoning drift (start position and course of the
+    first 20 m aligned to truth, the largest error over the drive) within 0.5 % of the path."""
+    d = sim.simulate("husky-loop", seed=7, rate_hz=1660.0, keep_components=False)
+    report = processing.process_loaded(_sim_drive(d), tmp_path, FilterConfig(), FusionConfig(), plots=False)
+    assert "radius_scale" in report["self_calibration"]["applied"]
+    acc = report["accuracy"]
+    for w in ("left", "right"):
+        assert acc["speed"][w]["rmse_pct_of_mean_speed"] <= 1.0, acc["speed"][w]
+    dr = acc["dead_reckoning"]["course_aligned"]
+    assert dr["path_length_m"] > 240
+    assert dr["max_error_pct_of_path"] <= 0.5, dr
 
-    Targets: wheel speed RMSE within 1 % of the mean speed; dead-reckoning error within 0.5 % of the path length.
-    As simulated, the rim gyros' bias also changes while driving (g-sensitivity to the centripetal acceleration,
-    random walk): invisible between stops, it turns the track by 1-3 deg over the loop. Measured over seeds 1-14:
-    RMSE within 0.5 % for 11 of 14 seeds (max 0.68 %), final error within 0.5 % for 8 of 14 (max 1.16 %). With those
-    in-motion bias changes taken out of the simulated gyro, every error falls below 0.1 %: the target holds for
-    what the pipeline can know, and is asserted on both below.
-    """
-    d = sim.simulate("husky-loop", seed=7, rate_hz=1660.0, keep_components=True)
-    assert d.imu.gyro_bias_rad_s is not None
-    bias_change = d.imu.gyro_bias_rad_s.copy()
-    for wi in (0, 1):
-        sel = d.imu.wheel == wi
-        bias_change[sel] -= bias_change[sel][0]  # the bias a standstill at the start measures
-    results = {}
-    for label, gyro in (("as simulated", d.imu.gyro_rad_s), ("bias changes removed", d.imu.gyro_rad_s - bias_change)):
-        dr = _sim_drive(d)
-        pipe = OdometryEstimator(dr.vehicle, FilterConfig(), dr.imu.sample_rate_hz())
-        pipe.set_origin(float(d.truth_x[0]), float(d.truth_y[0]), float(d.truth_yaw[0]))  # standing still there
-        out = pipe.run(dr.imu.t, dr.imu.wheel, np.ascontiguousarray(gyro))
-        assert dr.truth is not None
-        sp = processing.score_speed(out, dr.truth)
-        for w in ("left", "right"):
-            assert sp[w]["rmse_pct_of_mean_speed"] <= 1.0, (label, sp[w])  # measured 0.16 %
-        results[label] = processing.score_track(out.odom.t, out.odom.x_m, out.odom.y_m, dr.truth)
-        assert results[label]["path_length_m"] > 240
-        assert pipe.diagnostics()["wheels"]["left"]["bias_reseeds"] == 3  # the start and the two stops
-    sim_, ideal = results["as simulated"], results["bias changes removed"]
-    assert sim_["rmse_pct_of_path"] <= 0.5, sim_  # measured 0.36 %
-    assert sim_["final_error_pct_of_path"] <= 1.0, sim_  # measured 0.58 %
-    assert ideal["rmse_pct_of_path"] <= 0.2 and ideal["final_error_pct_of_path"] <= 0.5, ideal  # measured < 0.1 %
+
+def test_car_dead_reckoning_drift_within_one_percent(car: sim.SimulatedDrive, tmp_path: Path) -> None:
+    """Issue 12: the simulated car (1.6 km, the harder sensor errors) drifts at most 1 % of its path."""
+    report = processing.process_loaded(_sim_drive(car), tmp_path, FilterConfig(), FusionConfig(), plots=False)
+    dr = report["accuracy"]["dead_reckoning"]["course_aligned"]
+    assert dr["path_length_m"] > 1000
+    assert dr["max_error_pct_of_path"] <= 1.0, dr
 
 
 @pytest.fixture(scope="module")
@@ -183,6 +174,8 @@ def test_car_with_a_disturbed_compass_fused_beats_dead_reckoning_and_gps(car: si
 
 
 def test_calibration_corrects_a_wrong_wheel_radius(car: sim.SimulatedDrive, tmp_path: Path) -> None:
+    """A vehicle.toml radius 2 % too large on top of the simulated tyres' 2.7 % below nominal: the self-calibration
+    (GPS Doppler speed) finds the total; `--calibrate` (the GTSAM graph from positions) finds it too, alone."""
     dr = _sim_drive(car)
     v = dr.vehicle
     wrong = dataclasses.replace(
@@ -191,19 +184,30 @@ def test_calibration_corrects_a_wrong_wheel_radius(car: sim.SimulatedDrive, tmp_
     )
     dr = dataclasses.replace(dr, vehicle=wrong)
     assert dr.truth is not None
+    true_scale = {w: car.meta["wheels"][w]["radius_mean_m"] / getattr(wrong, w).radius_m for w in ("left", "right")}
     before = processing.score_speed(
         OdometryEstimator(wrong, FilterConfig(), dr.imu.sample_rate_hz()).run(dr.imu.t, dr.imu.wheel, dr.imu.gyro_rad_s),
         dr.truth,
     )
-    report = processing.process_loaded(dr, tmp_path, FilterConfig(), FusionConfig(calibrate=True), plots=False)
-    cal = report["calibration"]
+    report = processing.process_loaded(dr, tmp_path / "self", FilterConfig(), FusionConfig(), plots=False)
+    sc = report["self_calibration"]
+    assert {"radius_scale", "relative_scale"} <= set(sc["applied"])
+    for w in ("left", "right"):
+        sp = report["accuracy"]["speed"][w]
+        assert before[w]["rmse_pct_of_mean_speed"] > 3.0
+        # the wheels' scales with the tyres' radius, the gyros' sensitivity and the axle tilt in them: the speeds
+        # are unbiased to 0.2 % (measured 0.03-0.08 %)
+        assert abs(sp["mean_error_m_s"]) < 0.002 * sp["mean_speed_m_s"], sp
+        assert sp["rmse_pct_of_mean_speed"] < 0.6
+    graph = processing.process_loaded(dr, tmp_path / "graph", FilterConfig(), FusionConfig(calibrate=True), plots=False,
+                                      self_calibrate=False)
+    cal = graph["calibration"]
     assert cal["reliable"] and cal["applied"]
     for w in ("left", "right"):
-        assert abs(cal[f"radius_scale_{w}"] * 1.02 - 1.0) < 0.006  # measured 0.9776 (true 0.9804)
-        assert before[w]["rmse_pct_of_mean_speed"] > 1.5
-        assert report["accuracy"]["speed"][w]["rmse_pct_of_mean_speed"] < 0.6  # measured 0.29 %
-        assert report["accuracy"]["speed_before_calibration"][w]["rmse_m_s"] == pytest.approx(before[w]["rmse_m_s"])
-    assert report["settings"]["vehicle"]["left"]["radius_scale"] == pytest.approx(cal["radius_scale_left"])
+        assert abs(cal[f"radius_scale_{w}"] / true_scale[w] - 1.0) < 0.006
+        assert graph["accuracy"]["speed_before_calibration"][w]["rmse_pct_of_mean_speed"] > 3.0
+        assert graph["accuracy"]["speed"][w]["rmse_pct_of_mean_speed"] < 1.0
+    assert graph["settings"]["vehicle"]["left"]["radius_scale"] == pytest.approx(cal["radius_scale_left"])
 
 
 def test_simulated_drive_written_by_the_simulator_processes_through_the_cli(tmp_path: Path) -> None:
@@ -214,8 +218,14 @@ def test_simulated_drive_written_by_the_simulator_processes_through_the_cli(tmp_
     report = json.loads((out / "report.json").read_text())
     assert report["counts"]["gps_rows_no_fix"] > 0  # the simulated outages (fix 0 rows) were dropped
     assert report["counts"]["imu_rows"] == len(d.imu.t)
+    # a 1-min, 29 m drive: the Doppler speed finds the tyres' radius to about 0.35 %, above the 0.2 % threshold
+    # for applying it ([calibration] radius_sigma_max), so the speeds keep the 2.7 % of the uncalibrated tyre
+    found = report["self_calibration"]["this_drive"]["radius_scale"]
+    true_scale = d.meta["wheels"]["left"]["radius_mean_m"] / d.vehicle.left.radius_m
+    assert abs(found["value"] - true_scale) < 3 * found["sigma"] + 0.002
+    assert ("radius_scale" in report["self_calibration"]["applied"]) == (found["sigma"] <= 0.002)
     for w in ("left", "right"):
-        assert report["accuracy"]["speed"][w]["rmse_pct_of_mean_speed"] < 1.0
+        assert report["accuracy"]["speed"][w]["rmse_pct_of_mean_speed"] < 3.5
     assert report["utm"]["zone"] == 45
 
 
@@ -472,3 +482,66 @@ def test_initial_yaw_falls_back_to_the_gps_course() -> None:
     assert source == "gps course" and yaw == pytest.approx(math.pi / 4)
     yaw, source = processing.initial_yaw(interchange.HeadingData(np.array([0.0]), np.array([1.25])), t, east, north)
     assert yaw == 1.25 and source == "heading.csv"
+
+
+# ---------------------------------------------------------------------------------------------- GPS outages
+
+
+def test_a_60_s_gps_outage_has_poses_from_dead_reckoning(tmp_path: Path) -> None:
+    """Issue 12 item 6: the simulated car drives 540 m through a tunnel (60 s without a fix). trajectory.csv holds a
+    pose at least at 10 Hz inside it, from dead reckoning; the largest error inside is at most 2 % of the distance
+    driven in it. Online (`OnlineFusion.pose_at`, what the daemon publishes at [zenoh] pose_rate_hz) the pose goes
+    on with a sigma that grows, covers the error, and the first fix after the tunnel is accepted within 3 sigma."""
+    from inertial_gateway.fusion import OnlineFusion
+
+    d = sim.simulate("car-tunnel", seed=1, rate_hz=208.0, keep_components=False)
+    (t_in, t_out), = d.meta["gps"]["tunnels_s"]
+    report = processing.process_loaded(d.as_drive(), tmp_path, FilterConfig(), FusionConfig(), plots=False)
+    traj = np.loadtxt(tmp_path / "trajectory.csv", delimiter=",", skiprows=1)
+    inside = (traj[:, 0] > t_in) & (traj[:, 0] < t_out)
+    assert np.diff(traj[inside, 0]).max() <= 0.1 + 1e-6 and inside.sum() >= 590
+    truth = d.truth_at(traj[inside, 0])
+    err = np.hypot(traj[inside, 1] - truth["x"], traj[inside, 2] - truth["y"])
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(d.truth_x), np.diff(d.truth_y)))])
+    driven = float(np.interp(t_out, d.truth_t, s) - np.interp(t_in, d.truth_t, s))
+    assert driven > 400
+    assert err.max() <= 0.02 * driven, (err.max(), driven)
+    assert report["counts"]["trajectory_rows"] >= 10 * d.duration_s * 0.95
+
+    # online, from the same (calibrated) odometry as the report's
+    vehicle = dataclasses.replace(d.vehicle, left=dataclasses.replace(
+        d.vehicle.left, radius_scale=report["settings"]["vehicle"]["left"]["radius_scale"]), right=dataclasses.replace(
+        d.vehicle.right, radius_scale=report["settings"]["vehicle"]["right"]["radius_scale"]),
+        track_width_m=report["settings"]["vehicle"]["track_width_m"])
+    drive = d.as_drive()
+    out, _, _ = processing.run_pipeline(drive, vehicle, FilterConfig(), (0.0, 0.0, report["origin"]["yaw_enu"]),
+                                        yaw_source="auto")
+    gps = drive.gps
+    east, north, _ = processing._gps_utm(gps)
+    x0, y0 = float(east[0]), float(north[0])
+    f = OnlineFusion(FusionConfig(), vehicle.track_width_m)
+    od = out.odom
+    od_shift = dataclasses.replace(od, x_m=od.x_m + x0, y_m=od.y_m + y0)
+    f.add_odometry(od_shift)
+    published: list = []
+    jump = None
+    k_fix = 0
+    for t in np.arange(gps.t[0], t_out + 20.0, 0.05):
+        while k_fix < len(gps) and gps.t[k_fix] <= t:
+            before = f.pose_at(float(gps.t[k_fix]))
+            fused = f.add_gps(float(gps.t[k_fix]), float(east[k_fix]), float(north[k_fix]), float(gps.hdop[k_fix]), 1)
+            if jump is None and gps.t[k_fix] > t_out and fused is not None and before is not None:
+                jump = (math.hypot(fused.x_m - before.x_m, fused.y_m - before.y_m),
+                        3.0 * math.hypot(before.sigma_x_m, before.sigma_y_m))
+            k_fix += 1
+        if t_in < t < t_out:
+            p = f.pose_at(float(t))
+            assert p is not None
+            published.append(p)
+    sig = np.array([math.hypot(p.sigma_x_m, p.sigma_y_m) for p in published])
+    assert sig[-1] > 3 * sig[0]  # honest: the sigma grows through the tunnel
+    tr = d.truth_at(np.array([p.t for p in published]))
+    e = np.hypot(np.array([p.x_m for p in published]) - tr["x"], np.array([p.y_m for p in published]) - tr["y"])
+    assert e.max() <= 0.02 * driven
+    assert np.mean(e <= 3 * sig) > 0.95
+    assert jump is not None and jump[0] <= jump[1], jump  # the first fix after the tunnel: accepted, within 3 sigma

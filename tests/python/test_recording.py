@@ -246,9 +246,11 @@ def test_truncated_at_every_offset_reads_a_prefix(tmp_path: Path) -> None:
 # ------------------------------------------------------------------------------------------- export and replay
 
 
-def _synthetic_streams(seconds: float = 4.0) -> tuple[list[tuple[float, str, bytes]], dict]:
-    """Wheel receiver frames (speedcore.FrameEncoder, two nodes at 1660 Hz with clock offsets and drift) and NMEA
-    at 5 Hz, cut into reads every 10 ms as a serial port delivers them; returns (t_host, channel, bytes) reads."""
+def _synthetic_streams(seconds: float = 4.0, omega: float = 10.0,
+                       speed_knots: float = 0.5) -> tuple[list[tuple[float, str, bytes]], dict]:
+    """Wheel receiver frames (speedcore.FrameEncoder, two nodes at 1660 Hz with clock offsets and drift, both
+    wheels rolling at ``omega`` rad/s) and NMEA at 5 Hz (RMC speed ``speed_knots``), cut into reads every 10 ms as a
+    serial port delivers them; returns (t_host, channel, bytes) reads."""
     from inertial_gateway import speedcore
 
     rng = np.random.default_rng(1)
@@ -258,7 +260,6 @@ def _synthetic_streams(seconds: float = 4.0) -> tuple[list[tuple[float, str, byt
     encoders = {n: speedcore.FrameEncoder(n) for n in (0, 1)}
     pending: list[tuple[float, str, bytes]] = []
     n_packets = int(seconds * odr / per_packet)
-    omega = 10.0
     last_arrival = {0: 0.0, 1: 0.0}
     for k in range(n_packets):
         for node in (0, 1):
@@ -276,7 +277,7 @@ def _synthetic_streams(seconds: float = 4.0) -> tuple[list[tuple[float, str, byt
         t_fix = T0 + 0.2 * k
         utc = time.gmtime(int(t_fix))
         hms = time.strftime("%H%M%S", utc) + f".{round((t_fix % 1) * 100) % 100:02d}"
-        body_rmc = f"GPRMC,{hms},A,4808.2200,N,01134.5000,E,0.5,90.0,{time.strftime('%d%m%y', utc)},,,A"
+        body_rmc = f"GPRMC,{hms},A,4808.2200,N,01134.5000,E,{speed_knots:g},90.0,{time.strftime('%d%m%y', utc)},,,A"
         body_gga = f"GPGGA,{hms},4808.2200,N,01134.5000,E,1,09,0.9,520.0,M,47.0,M,,"
         body_hdt = "GPHDT,90.0,T"
         text = b""

@@ -4,6 +4,7 @@ mode read back through real pseudo-terminals with real pyserial, the Rust frame 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import subprocess
@@ -38,6 +39,12 @@ def car_drive() -> sim.SimulatedDrive:
     return sim.simulate("car", seed=11, rate_hz=104.0)
 
 
+@pytest.fixture(scope="module")
+def tunnel_drive() -> sim.SimulatedDrive:
+    """The car through a tunnel (60 s without GNSS), then fast enough to saturate the rim sensors."""
+    return sim.simulate("car-tunnel", seed=5, rate_hz=208.0)
+
+
 def _csv(path: Path) -> list[list[str]]:
     with path.open(newline="") as fh:
         return list(csv.reader(fh))
@@ -50,6 +57,19 @@ def _truth_speed(drive: sim.SimulatedDrive, node: int, t: np.ndarray) -> np.ndar
 def _truth_yaw_rate(drive: sim.SimulatedDrive, t: np.ndarray) -> np.ndarray:
     wz = np.gradient(np.unwrap(drive.truth_yaw), drive.truth_t)
     return np.interp(t, drive.truth_t, wz)
+
+
+def _true_spin(drive: sim.SimulatedDrive, ws: sim.SimulatedWheel) -> np.ndarray:
+    """The wheel's true spin (rad/s): ground speed over the tyre's effective rolling radius."""
+    assert ws.radius_eff_m is not None
+    return _truth_speed(drive, ws.node, ws.t_true) / ws.radius_eff_m
+
+
+def _sensor_to_body(v: np.ndarray, ws: sim.SimulatedWheel) -> np.ndarray:
+    """Sensor axes -> wheel-body axes (b1, b2, b3 = axle) with the tilt undone (the inverse of the mounting)."""
+    k, sign = sim.axis_index(ws.axle_axis)
+    tilted = np.stack([v[:, (k + 1) % 3], sign * v[:, (k + 2) % 3], sign * v[:, k]], axis=1)
+    return tilted @ sim.tilt_matrix(ws.tilt_rad, ws.tilt_azimuth_rad).T
 
 
 # ---------------------------------------------------------------------------------------------- reproducibility
@@ -69,8 +89,17 @@ def test_same_seed_same_drive_other_seed_other_drive(tmp_path: Path) -> None:
     assert np.array_equal(a.truth_x, c.truth_x)
     sim.write_drive(a, tmp_path / "a")
     sim.write_drive(b, tmp_path / "b")
-    for f in ("imu.csv", "gps.csv", "heading.csv", "truth.csv", "vehicle.toml"):
+    for f in ("imu.csv", "gps.csv", "heading.csv", "truth.csv", "vehicle.toml", "truth.json"):
         assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f
+    # every drawn error differs with the seed, and stays put with it
+    for key in ("gyro_scale_error", "axle_tilt_deg", "radius_static_m", "gyro_turn_on_bias_rad_s"):
+        assert a.meta["wheels"]["left"][key] == b.meta["wheels"]["left"][key]
+        assert a.meta["wheels"]["left"][key] != c.meta["wheels"]["left"][key], key
+    # one model's change does not reshuffle the others (each source has its own generator)
+    no_scale = dataclasses.replace(sim.get_scenario("short"), gyro=sim.GyroModel(scale_error_sigma=0.0))
+    d = sim.simulate(no_scale, seed=3, rate_hz=208.0)
+    assert np.array_equal(d.gps_lat, a.gps_lat, equal_nan=True) and np.array_equal(d.imu.accel_m_s2, a.imu.accel_m_s2)
+    assert d.meta["wheels"]["left"]["axle_tilt_deg"] == a.meta["wheels"]["left"]["axle_tilt_deg"]
 
 
 # ---------------------------------------------------------------------------------------------- rim sensor physics
@@ -82,13 +111,16 @@ def test_axle_axis_reads_wheel_spin_times_sign_plus_bias(short_drive: sim.Simula
     for ws in d.wheels:
         assert ws.gyro_true_rad_s is not None and ws.gyro_bias_rad_s is not None
         k, sign = sim.axis_index(ws.axle_axis)
-        radius = d.vehicle.wheel(ws.name).radius_m
-        spin = _truth_speed(d, ws.node, ws.t_true) / radius
+        spin = _true_spin(d, ws)
         assert spin.max() > 8.0  # the wheel really turns (1.8 m/s on a 0.165 m wheel)
-        # noise-free axle component = sign * spin (truth is 100 Hz, so allow its interpolation error)
-        assert np.max(np.abs(sign * ws.gyro_true_rad_s[:, k] - spin)) < 5e-3
-        # measurement = ideal + bias + noise: at rest the residual is white noise of the preset's variance
-        resid = ws.gyro_rad_s - ws.gyro_true_rad_s - ws.gyro_bias_rad_s
+        # noise-free axle component = sign * spin cos(tilt), plus the yaw rate the tilt mixes in (truth is 100 Hz, so
+        # allow its interpolation error)
+        cos_tilt = sign * ws.axle_in_sensor()[k]
+        assert cos_tilt == pytest.approx(math.cos(ws.tilt_rad), abs=1e-12)
+        slack = 5e-3 + np.abs(_truth_yaw_rate(d, ws.t_true)) * math.sin(ws.tilt_rad)
+        assert np.all(np.abs(sign * ws.gyro_true_rad_s[:, k] - spin * cos_tilt) < slack)
+        # measurement = (1 + scale) ideal + bias + noise: at rest the residual is white noise of the preset's variance
+        resid = ws.gyro_rad_s - (1.0 + ws.gyro_scale_error) * ws.gyro_true_rad_s - ws.gyro_bias_rad_s
         still = spin == 0.0
         assert still.sum() > 4000
         sigma = math.sqrt(noise.white_variance_rad2_s2)
@@ -112,7 +144,9 @@ def test_in_plane_axes_see_the_yaw_rate_turning_with_the_wheel(short_drive: sim.
     for ws in d.wheels:
         k, _sign = sim.axis_index(ws.axle_axis)
         assert ws.gyro_true_rad_s is not None
-        inplane = np.delete(ws.gyro_true_rad_s, k, axis=1)
+        # without the tilt's leak of the spin (constant in the sensor frame), the in-plane axes see the yaw rate
+        leak = np.delete(_true_spin(d, ws)[:, None] * ws.axle_in_sensor()[None, :], k, axis=1)
+        inplane = np.delete(ws.gyro_true_rad_s, k, axis=1) - leak
         wz = _truth_yaw_rate(d, ws.t_true)
         assert np.abs(wz).max() > 0.3  # there are turns
         assert np.max(np.abs(np.hypot(inplane[:, 0], inplane[:, 1]) - np.abs(wz))) < 5e-3
@@ -121,11 +155,9 @@ def test_in_plane_axes_see_the_yaw_rate_turning_with_the_wheel(short_drive: sim.
         runs = np.flatnonzero(np.diff(turning.astype(int)) == 1)
         start = runs[0] + 1
         stop = start + np.argmin(turning[start:])
-        ang = np.unwrap(
-            np.arctan2(ws.gyro_true_rad_s[start:stop, (k + 2) % 3], ws.gyro_true_rad_s[start:stop, (k + 1) % 3])
-        )
-        radius = d.vehicle.wheel(ws.name).radius_m
-        turned_wheel = np.trapezoid(_truth_speed(d, ws.node, ws.t_true[start:stop]), ws.t_true[start:stop]) / radius
+        body = _sensor_to_body(ws.gyro_true_rad_s[start:stop], ws)
+        ang = np.unwrap(np.arctan2(body[:, 1], body[:, 0]))
+        turned_wheel = np.trapezoid(_true_spin(d, ws)[start:stop], ws.t_true[start:stop])
         assert turned_wheel > 2 * math.pi
         assert abs(abs(ang[-1] - ang[0]) - turned_wheel) < 0.02 * turned_wheel
 
@@ -133,9 +165,9 @@ def test_in_plane_axes_see_the_yaw_rate_turning_with_the_wheel(short_drive: sim.
 def test_accelerometer_sees_gravity_turning_with_the_wheel_plus_centripetal(short_drive: sim.SimulatedDrive) -> None:
     d = short_drive
     g = sim.G_M_S2
-    r_s = sim.HUSKY.rim_sensor_radius_m
     for ws in d.wheels:
-        k, sign = sim.axis_index(ws.axle_axis)
+        r_s = ws.mount_radius_m
+        assert r_s == sim.HUSKY.mounts[ws.node].radius_m == 0.08
         v = _truth_speed(d, ws.node, ws.t_true)
         # at rest (each standstill at its own wheel angle) the magnitude is g, plus the bias of tens of mg
         first = ws.t_true < 3.5
@@ -148,16 +180,18 @@ def test_accelerometer_sees_gravity_turning_with_the_wheel_plus_centripetal(shor
         a_long = np.gradient(v, ws.t_true)
         cruise = (v > 1.0) & (np.abs(a_long) < 0.05) & (np.abs(_truth_yaw_rate(d, ws.t_true)) < 1e-3)
         assert cruise.sum() > 1000
-        radius = d.vehicle.wheel(ws.name).radius_m
-        spin = v[cruise] / radius
-        b1 = ws.accel_m_s2[cruise, (k + 1) % 3]
-        b2 = sign * ws.accel_m_s2[cruise, (k + 2) % 3]
-        with_centripetal = np.hypot(b1 + spin**2 * r_s, b2).mean()
-        without = np.hypot(b1, b2).mean()
+        spin = _true_spin(d, ws)[cruise]
+        body = _sensor_to_body(ws.accel_m_s2[cruise], ws)
+        with_centripetal = np.hypot(body[:, 0] + spin**2 * r_s, body[:, 1]).mean()
+        without = np.hypot(body[:, 0], body[:, 1]).mean()
         assert abs(with_centripetal - g) < 0.3
         assert abs(without - g) > 1.0  # the centripetal term is about 1 g here: the check above is not trivial
-        # and the axle axis sees no gravity: only the bias, lateral terms and vibration
-        assert abs(ws.accel_m_s2[cruise, k].mean()) < 1.0
+        # and the axle sees no gravity: only the bias, lateral terms and vibration
+        assert abs(body[:, 2].mean()) < 1.0
+        # the noise-free specific force is that, exactly: mean tangential term dspin/dt r_s is zero at cruise
+        assert ws.accel_true_m_s2 is not None
+        ideal = _sensor_to_body(ws.accel_true_m_s2[cruise], ws)
+        assert np.max(np.abs(np.hypot(ideal[:, 0] + spin**2 * r_s, ideal[:, 1]) - g)) < 0.05
 
 
 def test_mounting_is_a_rotation_for_every_axle_axis() -> None:
@@ -170,6 +204,168 @@ def test_mounting_is_a_rotation_for_every_axle_axis() -> None:
         assert np.isclose(np.linalg.det(rot), 1.0)
         k, sign = sim.axis_index(axis)
         assert np.allclose(s[:, k], sign * body[:, 2])
+
+
+def test_gyro_scale_errors_have_their_size_per_wheel_and_axis(car_drive: sim.SimulatedDrive) -> None:
+    d = car_drive
+    sigma = sim.get_scenario("car").gyro.scale_error_sigma
+    assert sigma == 0.003
+    slopes = []
+    for ws in d.wheels:
+        assert ws.gyro_true_rad_s is not None and ws.gyro_bias_rad_s is not None
+        k, _sign = sim.axis_index(ws.axle_axis)
+        true = ws.gyro_true_rad_s[:, k]
+        moving = np.abs(true) > 5.0
+        # the ratio of the measured axle rate (bias removed) to the true one is 1 + the wheel's scale error
+        meas = ws.gyro_rad_s[moving, k] - ws.gyro_bias_rad_s[moving, k]
+        slope = float(np.dot(meas, true[moving]) / np.dot(true[moving], true[moving]))
+        assert slope - 1.0 == pytest.approx(ws.gyro_scale_error[k], abs=2e-4)
+        assert d.meta["wheels"][ws.name]["gyro_scale_error"] == ws.gyro_scale_error.tolist()
+        slopes.append(slope)
+    # the two wheels' ratios differ by the difference of their scale errors (the WID car's: 0.2 %)
+    k_l, k_r = (sim.axis_index(ws.axle_axis)[0] for ws in d.wheels)
+    diff = d.wheels[0].gyro_scale_error[k_l] - d.wheels[1].gyro_scale_error[k_r]
+    assert slopes[0] - slopes[1] == pytest.approx(diff, abs=3e-4)
+    # independent per wheel, axis and seed with the configured sigma
+    draws = np.array(
+        [
+            sim.simulate("short", seed=s, rate_hz=104.0, keep_components=False).meta["wheels"][w]["gyro_scale_error"]
+            for s in range(12)
+            for w in sim.WHEELS
+        ]
+    ).ravel()
+    assert len(set(draws.tolist())) == len(draws)
+    assert 0.7 * sigma < draws.std() < 1.3 * sigma and abs(draws.mean()) < 4 * sigma / math.sqrt(len(draws))
+
+
+def test_axle_tilt_leaks_the_spin_into_the_in_plane_axes(short_drive: sim.SimulatedDrive) -> None:
+    d = short_drive
+    lo, hi = sim.RIM_MOUNT.tilt_deg
+    for ws in d.wheels:
+        assert ws.gyro_true_rad_s is not None and ws.gyro_bias_rad_s is not None
+        tilt_deg = d.meta["wheels"][ws.name]["axle_tilt_deg"]
+        assert lo <= tilt_deg <= hi and tilt_deg == pytest.approx(math.degrees(ws.tilt_rad))
+        k, sign = sim.axis_index(ws.axle_axis)
+        spin = _true_spin(d, ws)
+        straight = (spin > 5.0) & (np.abs(_truth_yaw_rate(d, ws.t_true)) < 1e-3)
+        assert straight.sum() > 5000
+        # driving straight, the in-plane axes read spin sin(tilt) along a direction fixed in the sensor frame
+        per_spin = np.delete(ws.gyro_true_rad_s[straight], k, axis=1) / spin[straight, None]
+        assert np.allclose(per_spin, np.delete(ws.axle_in_sensor(), k), atol=2e-4)
+        assert np.hypot(*per_spin.mean(axis=0)) == pytest.approx(math.sin(ws.tilt_rad), abs=2e-4)
+        # the axle axis reads cos(tilt) of the spin (0.4 % low at 5 deg)
+        assert np.allclose(sign * ws.gyro_true_rad_s[straight, k] / spin[straight], math.cos(ws.tilt_rad), atol=2e-4)
+        # and the measured gyro shows the leak too (noise, vibration and the scale error on top)
+        meas = np.delete(ws.gyro_rad_s[straight] - ws.gyro_bias_rad_s[straight], k, axis=1)
+        fit = np.linalg.lstsq(spin[straight, None], meas, rcond=None)[0][0]
+        assert np.hypot(*fit) == pytest.approx(math.sin(ws.tilt_rad), rel=0.05)
+        # the accelerometer is tilted with the gyro (one chip): its axle axis sees part of the centripetal term
+        assert ws.accel_true_m_s2 is not None
+        body = _sensor_to_body(ws.accel_true_m_s2[straight], ws)
+        assert np.abs(body[:, 2]).max() < 0.05 < np.abs(ws.accel_true_m_s2[straight, k]).max()
+
+
+def test_mount_radius_and_tilt_are_configurable_per_wheel() -> None:
+    hub = sim.HUB_MOUNT
+    veh = dataclasses.replace(sim.CAR, mounts=(hub, sim.MountModel(0.2, (3.0, 3.0))))
+    sc = dataclasses.replace(sim.get_scenario("short"), vehicle=veh)
+    d = sim.simulate(sc, seed=2, rate_hz=208.0)
+    left, right = d.wheels
+    assert left.mount_radius_m == hub.radius_m == 0.015 and right.mount_radius_m == 0.2
+    assert hub.tilt_deg[0] <= math.degrees(left.tilt_rad) <= hub.tilt_deg[1] <= sim.RIM_MOUNT.tilt_deg[0]
+    assert math.degrees(right.tilt_rad) == pytest.approx(3.0)
+    assert d.meta["models"]["vehicle"]["mounts"][1] == {"radius_m": 0.2, "tilt_deg": (3.0, 3.0)}
+
+
+def test_centripetal_acceleration_is_spin_squared_times_the_mount_radius(car_drive: sim.SimulatedDrive) -> None:
+    """As the WID rim IMUs were measured: the radial accelerometer axis fitted on [spin^2, 1] over the drive (gravity
+    turns with the wheel and averages out)."""
+    d = car_drive
+    for ws in d.wheels:
+        assert ws.mount_radius_m == sim.RIM_MOUNT.radius_m == 0.15
+        k, _sign = sim.axis_index(ws.axle_axis)
+        spin = _true_spin(d, ws)
+        moving = spin > 6.0
+        radial = ws.accel_m_s2[moving, (k + 1) % 3]  # b1: from the axle out to the sensor
+        coef = np.linalg.lstsq(np.stack([spin[moving] ** 2, np.ones(moving.sum())], 1), radial, rcond=None)[0]
+        assert -coef[0] == pytest.approx(ws.mount_radius_m, rel=0.02)
+        # at the car's 8 m/s the rim sensor feels 112 m/s^2, more than the WID car's 21-28 (which drove slower)
+        assert (spin**2 * ws.mount_radius_m).max() > 100.0
+        # the tangential term dspin/dt r_s along b2 (gravity and the centre's acceleration turn with the wheel and
+        # average out over the revolutions of each speed change)
+        assert ws.accel_true_m_s2 is not None
+        body = _sensor_to_body(ws.accel_true_m_s2, ws)
+        dspin = np.gradient(spin, ws.t_true)
+        assert np.abs(dspin).max() * ws.mount_radius_m > 0.5
+        sel = moving & (np.abs(_truth_yaw_rate(d, ws.t_true)) < 1e-3)
+        tangential = np.dot(body[sel, 1], dspin[sel]) / np.dot(dspin[sel], dspin[sel])
+        assert tangential == pytest.approx(ws.mount_radius_m, rel=0.1)
+
+
+def test_effective_rolling_radius_is_off_nominal_and_changes_with_speed_and_load(car_drive: sim.SimulatedDrive) -> None:
+    d = car_drive
+    tyre = sim.CAR.tyre
+    r0 = d.vehicle.left.radius_m
+    assert r0 == sim.CAR.radius_m == 0.30  # vehicle.toml keeps the nominal radius
+    offsets = []
+    for ws in d.wheels:
+        assert ws.radius_eff_m is not None
+        meta = d.meta["wheels"][ws.name]
+        offsets.append(meta["radius_offset"])
+        assert meta["radius_static_m"] == pytest.approx(r0 * (1 + meta["radius_offset"]))
+        assert abs(meta["radius_offset"] - tyre.offset) < 4 * tyre.offset_sigma
+        v = _truth_speed(d, ws.node, ws.t_true)
+        wz = _truth_yaw_rate(d, ws.t_true)
+        a = np.gradient(v, ws.t_true)
+        rel = ws.radius_eff_m / ws.radius_static_m - 1.0
+        # cruising straight: it grows with speed^2 (+0.1 % at 8 m/s)
+        cruise = (v > 1.0) & (np.abs(a) < 0.02) & (np.abs(wz) < 1e-3)
+        assert np.allclose(rel[cruise], tyre.speed_growth * (v[cruise] / tyre.speed_ref_m_s) ** 2, atol=3e-5)
+        assert rel[cruise].max() > 0.0009
+        # in a turn the outer wheel carries more load and rolls on a smaller radius than at the same speed straight
+        side = -1 if ws.node == 0 else 1
+        turning = (np.abs(wz) > 0.2) & (np.abs(a) < 0.02)
+        load_part = rel[turning] - tyre.speed_growth * (v[turning] / tyre.speed_ref_m_s) ** 2
+        outer = side * wz[turning] > 0  # a right turn (wz < 0) for the left wheel (side -1), a left turn for the right
+        assert load_part[outer].max() < -0.001 and load_part[~outer].min() > 0.001
+        assert np.abs(rel).max() < 0.004  # 0.1-0.3 %, as the issue asks
+        # the gyro sees it: its spin (tilt and scale removed) is the ground speed over the effective radius
+        assert ws.gyro_true_rad_s is not None
+        moving = v > 3.0
+        spin = ws.gyro_true_rad_s[moving] @ ws.axle_in_sensor()  # the rate about the true axle
+        assert np.allclose(v[moving] / spin, ws.radius_eff_m[moving], rtol=5e-4)
+        # a product that takes the nominal radius is 2.7 % long: the mean radius is what calibration must find
+        assert meta["radius_mean_m"] == pytest.approx(
+            np.trapezoid(v, ws.t_true) / np.trapezoid(v / ws.radius_eff_m, ws.t_true), rel=2e-4
+        )
+        assert 0.02 < 1.0 - meta["radius_mean_m"] / r0 < 0.035
+    assert offsets[0] != offsets[1]  # the two tyres differ
+
+
+def test_full_scale_saturation_of_gyro_and_accelerometer(tunnel_drive: sim.SimulatedDrive) -> None:
+    d = tunnel_drive
+    lsb_g = 70e-3 * math.pi / 180  # 2000 dps setting
+    lsb_a = 0.488e-3 * sim.G_M_S2  # 16 g setting
+    assert sim.get_scenario("car-tunnel").gyro.full_scale_dps == 2000
+    for ws in d.wheels:
+        assert ws.gyro_true_rad_s is not None
+        k, sign = sim.axis_index(ws.axle_axis)
+        counts = np.rint(ws.gyro_rad_s[:, k] / lsb_g)
+        assert np.allclose(ws.gyro_rad_s / lsb_g, np.rint(ws.gyro_rad_s / lsb_g), atol=1e-6)
+        clipped = counts == (32767 if sign > 0 else -32768)
+        fast = np.abs(ws.gyro_true_rad_s[:, k]) * (1 + ws.gyro_scale_error[k]) > 32768 * lsb_g + 0.1
+        slow = np.abs(ws.gyro_true_rad_s[:, k]) < 32767 * lsb_g - 0.5
+        assert fast.sum() > 1000 and np.all(clipped[fast]) and not np.any(clipped[slow])
+        assert ws.gyro_saturated == d.meta["wheels"][ws.name]["gyro_saturated_samples"] >= fast.sum()
+        # what the product checks (2000 dps, speedcore.InPlaneYaw): beyond it, never a wrapped or clipped-low value
+        assert np.abs(ws.gyro_rad_s[fast, k]).min() > 2000 * math.pi / 180
+        a_counts = np.rint(ws.accel_m_s2 / lsb_a)
+        assert np.allclose(ws.accel_m_s2 / lsb_a, a_counts, atol=1e-6)
+        assert a_counts.max() <= 32767 and a_counts.min() >= -32768
+        assert ws.accel_saturated == int(np.any((a_counts >= 32767) | (a_counts <= -32768), axis=1).sum()) > 1000
+    # the car scenario (8 m/s) stays inside both full scales
+    car = sim.simulate("car", seed=1, rate_hz=104.0, keep_components=False)
+    assert all(w["gyro_saturated_samples"] == w["accel_saturated_samples"] == 0 for w in car.meta["wheels"].values())
 
 
 def test_radio_loss_removes_whole_packets_and_rows_arrive_interleaved(short_drive: sim.SimulatedDrive) -> None:
@@ -244,6 +440,34 @@ def test_gps_error_statistics_outliers_and_no_fix(car_drive: sim.SimulatedDrive,
     assert np.corrcoef(err_e[~outl][:-lag], err_e[~outl][lag:])[0, 1] > 0.3
 
 
+def test_tunnel_has_no_fix_for_60_s_while_driving(tunnel_drive: sim.SimulatedDrive, tmp_path: Path) -> None:
+    d = tunnel_drive
+    ((t_in, t_out),) = d.meta["gps"]["tunnels_s"]
+    assert t_out - t_in == pytest.approx(60.0)
+    inside = (d.gps_t >= t_in) & (d.gps_t < t_out)
+    assert inside.sum() == 300 and np.all(d.gps_fix[inside] == 0) and np.all(np.isnan(d.gps_lat[inside]))
+    # driving all the while (8 m/s through a bending tunnel), and fixes again after it
+    v = 0.5 * (d.truth_v_left + d.truth_v_right)
+    in_truth = (d.truth_t >= t_in) & (d.truth_t < t_out)
+    assert v[in_truth].min() > 7.0
+    assert abs(np.unwrap(d.truth_yaw)[in_truth][-1] - np.unwrap(d.truth_yaw)[in_truth][0]) > math.radians(20)
+    after = (d.gps_t >= t_out) & (d.gps_t < t_out + 10.0)
+    assert d.gps_fix[after].mean() > 0.5 and d.gps_fix[d.gps_t < t_in].mean() > 0.9
+    # gps.csv: fix 0 rows (0,0, HDOP 99.99) over those 60 s
+    out = sim.write_drive(d, tmp_path / "tunnel")
+    rows = _csv(out / "gps.csv")[1:]
+    t = np.array([float(r[0]) for r in rows])
+    fix = np.array([int(r[4]) for r in rows])
+    sel = (t >= t_in) & (t < t_out)
+    assert sel.sum() == 300 and np.all(fix[sel] == 0)
+    assert all(r[1:3] == ["0.000000000", "0.000000000"] for r, s_ in zip(rows, sel) if s_)
+    assert json.loads((out / "truth.json").read_text())["gps"]["tunnels_s"] == [[t_in, t_out]]
+    # the marker stays between the same segments when the drive is scaled
+    scaled = sim.simulate("car-tunnel", seed=5, rate_hz=104.0, duration_scale=0.5, keep_components=False)
+    ((s_in, s_out),) = scaled.meta["gps"]["tunnels_s"]
+    assert s_out - s_in == pytest.approx(60.0) and s_in < t_in
+
+
 def test_compass_has_offset_wander_and_noise(car_drive: sim.SimulatedDrive) -> None:
     d = car_drive
     hm = sim.get_scenario("car").heading
@@ -296,9 +520,9 @@ def test_car_scenario_reaches_8_m_s_with_a_car_geometry(car_drive: sim.Simulated
     v = 0.5 * (d.truth_v_left + d.truth_v_right)
     assert 7.9 < v.max() <= 8.0 + 1e-6
     assert d.vehicle.track_width_m == 1.45 and d.vehicle.left.radius_m == 0.30
-    # 8 m/s on a 0.30 m wheel is 1528 dps: inside the 2000 dps full scale, never saturated
+    # 8 m/s on a 0.292 m (effective) wheel is 1570 dps: inside the 2000 dps full scale, never saturated
     lsb = 70e-3 * math.pi / 180
-    assert np.abs(d.imu.gyro_rad_s).max() < 32767 * lsb
+    assert np.abs(d.imu.gyro_rad_s).max() < 2000 * math.pi / 180 < 32767 * lsb
 
 
 def test_written_drive_follows_the_interchange_layout(short_drive: sim.SimulatedDrive, tmp_path: Path) -> None:
@@ -314,7 +538,7 @@ def test_written_drive_follows_the_interchange_layout(short_drive: sim.Simulated
     for name in ("left", "right"):
         assert np.all(np.diff(vals[wheel == name, 0]) > 0)
     assert np.allclose(vals[:, 1:4], short_drive.imu.gyro_rad_s, atol=5e-7)
-    assert _csv(out / "gps.csv")[0] == ["t", "lat", "lon", "alt", "fix", "hdop"]
+    assert _csv(out / "gps.csv")[0] == ["t", "lat", "lon", "alt", "fix", "hdop", "speed_m_s", "course_deg"]
     assert _csv(out / "heading.csv")[0] == ["t", "yaw"]
     truth = _csv(out / "truth.csv")
     assert truth[0] == ["t", "x", "y", "yaw", "v_left", "v_right"]
@@ -483,7 +707,7 @@ def test_demo_config_points_the_daemon_at_the_ptys_and_monitor_scores_against_tr
     cfg = load_gateway(tmp_path / "gateway.toml")
     assert cfg.wheels_serial.port == "/dev/pts/98" and cfg.wheels_serial.format == "frames"
     assert cfg.gps_serial.port == "/dev/pts/99" and cfg.gps_serial.format == "nmea"
-    assert cfg.zenoh.listen == ("tcp/0.0.0.0:17999",)
+    assert cfg.zenoh.listen == ("tcp/127.0.0.1:17999",)  # loopback only without --tls
     assert cfg.vehicle.track_width_m == short_drive.vehicle.track_width_m
     assert (cfg.vehicle.left.axle_axis, cfg.vehicle.right.axle_axis) == ("+z", "-z")
     # the monitor maps host time to drive time with t0_host and compares with truth.csv

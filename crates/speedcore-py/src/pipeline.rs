@@ -7,6 +7,8 @@ use numpy::{AllowTypeChange, PyArray1, PyArrayLike1, PyArrayLike2};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
+use speedcore::heading::{HeadingSettings, YawSource};
+use speedcore::inplane::{InPlaneSettings, InPlaneYaw};
 use speedcore::noise::GyroNoise;
 use speedcore::odometry::AxleAxis;
 use speedcore::pipeline::{
@@ -28,7 +30,10 @@ type Odom<'py> = (
     Col<'py>,
     Col<'py>,
     Col<'py>,
+    Col<'py>,
+    Col<'py>,
 );
+type Accel<'py> = Option<PyArrayLike2<'py, f64, AllowTypeChange>>;
 
 fn col<'py>(py: Python<'py>, v: &[f64]) -> Col<'py> {
     PyArray1::from_slice(py, v)
@@ -69,10 +74,41 @@ fn wheel_dict<'py>(
     out.set_item("bias_reseed_list", d.bias_reseed_list.clone())?;
     out.set_item("outputs", d.outputs)?;
     out.set_item("outputs_skipped_gap", d.outputs_skipped_gap)?;
+    out.set_item("accel_samples", d.accel_samples)?;
+    out.set_item(
+        "inplane",
+        p.inplane().map(|e| inplane_dict(py, e)).transpose()?,
+    )?;
     out.set_item("sample_rate_hz", p.settings().sample_rate_hz)?;
     out.set_item("rls_forgetting_per_sample", p.rls_forgetting_per_sample())?;
     out.set_item("window_n", p.window_n())?;
     Ok(out)
+}
+
+/// The in-plane estimator's state (docs/inplane.md).
+fn inplane_dict<'py>(py: Python<'py>, e: &InPlaneYaw) -> PyResult<Bound<'py, PyDict>> {
+    let out = PyDict::new(py);
+    out.set_item("locked", e.locked())?;
+    out.set_item("tilt_rad", e.tilt_rad())?;
+    out.set_item("axle_scale", e.axle_scale())?;
+    out.set_item("mount_radius_m", e.mount_radius_m())?;
+    out.set_item("mount_offset_m", e.mount_offset_m())?;
+    out.set_item("gyro_bias_rad_s", e.gyro_bias_rad_s())?;
+    out.set_item("accel_bias_m_s2", e.accel_bias_m_s2())?;
+    out.set_item("axle_bias_rad_s", e.axle_bias_rad_s())?;
+    out.set_item("rate_scale_error", e.rate_scale_error())?;
+    out.set_item("noise_rad_s", e.noise_rad_s())?;
+    out.set_item("accel_noise_m_s2", e.accel_noise_m_s2())?;
+    out.set_item("samples", e.samples())?;
+    out.set_item("saturated", e.saturated_count())?;
+    out.set_item("standstill_samples", e.standstill_samples())?;
+    out.set_item("relocks", e.relocks())?;
+    Ok(out)
+}
+
+/// The optional (N, 3) accelerometer as a row-major slice.
+fn accel_rows<'a>(a: &'a Accel<'_>) -> PyResult<Option<std::borrow::Cow<'a, [f64]>>> {
+    a.as_ref().map(|a| rows3("accel_m_s2", a)).transpose()
 }
 
 // ------------------------------------------------------------------------------------------ WheelPipeline
@@ -91,7 +127,7 @@ impl PyWheelPipeline {
     #[pyo3(signature = (
         axle_axis, radius_m, sample_rate_hz, noise, kind = "kf", q_omega = None, rls_forgetting = 0.99,
         output_rate_hz = 100.0, standstill_window_s = 1.0, standstill_threshold_rad_s = 0.05,
-        bias_init_min_s = 2.0
+        bias_init_min_s = 2.0, inplane = false
     ))]
     #[allow(clippy::too_many_arguments)]
     fn new(
@@ -106,6 +142,7 @@ impl PyWheelPipeline {
         standstill_window_s: f64,
         standstill_threshold_rad_s: f64,
         bias_init_min_s: f64,
+        inplane: bool,
     ) -> PyResult<Self> {
         let axle_axis: AxleAxis = axle_axis.parse().map_err(to_py)?;
         let noise = GyroNoise::new(
@@ -137,6 +174,11 @@ impl PyWheelPipeline {
             standstill_window_s,
             standstill_threshold_rad_s,
             bias_init_min_s,
+            inplane: inplane.then(|| {
+                let mut s = InPlaneSettings::new(axle_axis);
+                s.rolling_radius_m = radius_m;
+                s
+            }),
         })
         .map_err(to_py)?;
         Ok(Self {
@@ -145,19 +187,23 @@ impl PyWheelPipeline {
         })
     }
 
-    /// Samples (t (N,) s, gyro (N, 3) rad/s); returns the completed outputs (t, omega_rad_s, bias_rad_s,
-    /// speed_m_s).
+    /// Samples (t (N,) s, gyro (N, 3) rad/s, accelerometer (N, 3) m/s^2 or None); returns the completed outputs
+    /// (t, omega_rad_s, bias_rad_s, speed_m_s).
+    #[pyo3(signature = (t_s, gyro_rad_s, accel_m_s2 = None))]
     fn feed<'py>(
         &mut self,
         py: Python<'py>,
         t_s: PyArrayLike1<'py, f64, AllowTypeChange>,
         gyro_rad_s: PyArrayLike2<'py, f64, AllowTypeChange>,
+        accel_m_s2: Accel<'py>,
     ) -> PyResult<Speeds<'py>> {
         let t = slice1(&t_s);
         let g = rows3("gyro_rad_s", &gyro_rad_s)?;
+        let a = accel_rows(&accel_m_s2)?;
         let (t, g): (&[f64], &[f64]) = (&t, &g);
+        let a = a.as_deref();
         let (inner, out) = (&mut self.inner, &mut self.out);
-        maybe_detach(py, t.len(), move || inner.feed(t, g, out)).map_err(to_py)?;
+        maybe_detach(py, t.len(), move || inner.feed(t, g, a, out)).map_err(to_py)?;
         Ok(speed_cols(py, &mut self.out))
     }
 
@@ -174,7 +220,8 @@ impl PyWheelPipeline {
 
 // ---------------------------------------------------------------------------------------- OdometryPipeline
 
-/// Both wheels (copies of two fresh WheelPipelines) and dead reckoning (eq. 16) on the common output grid.
+/// Both wheels (copies of two fresh WheelPipelines) and dead reckoning (eq. 16; heading per yaw_source,
+/// docs/inplane.md eqs. I16-I22) on the common output grid.
 #[pyclass(name = "OdometryPipeline", module = "inertial_gateway.speedcore")]
 pub struct PyOdometryPipeline {
     pub(crate) inner: OdometryPipeline,
@@ -184,35 +231,68 @@ pub struct PyOdometryPipeline {
 #[pymethods]
 impl PyOdometryPipeline {
     #[new]
+    #[pyo3(signature = (
+        left, right, track_width_m, yaw_source = "differential", speed_noise_m_s_rthz = 0.003,
+        relative_scale_sigma = 0.01, yaw_gain_sigma = 0.05, scale_time_s = 600.0, error_correlation_s = 1.0,
+        min_speed_m_s = 1.0
+    ))]
+    #[allow(clippy::too_many_arguments)]
     fn new(
         left: PyRef<'_, PyWheelPipeline>,
         right: PyRef<'_, PyWheelPipeline>,
         track_width_m: f64,
+        yaw_source: &str,
+        speed_noise_m_s_rthz: f64,
+        relative_scale_sigma: f64,
+        yaw_gain_sigma: f64,
+        scale_time_s: f64,
+        error_correlation_s: f64,
+        min_speed_m_s: f64,
     ) -> PyResult<Self> {
-        let inner = OdometryPipeline::new(left.inner.clone(), right.inner.clone(), track_width_m)
-            .map_err(to_py)?;
+        let source: YawSource = yaw_source.parse().map_err(to_py)?;
+        let heading = HeadingSettings {
+            source,
+            speed_noise_m_s_rthz,
+            relative_scale_sigma,
+            yaw_gain_sigma,
+            scale_time_s,
+            error_correlation_s,
+            min_speed_m_s,
+        };
+        let inner = OdometryPipeline::with_heading(
+            left.inner.clone(),
+            right.inner.clone(),
+            track_width_m,
+            heading,
+        )
+        .map_err(to_py)?;
         Ok(Self {
             inner,
             out: PipelineOutputs::default(),
         })
     }
 
-    /// Interleaved samples of both wheels (t (N,) s, wheel_index (N,) 0 left / 1 right, gyro (N, 3) rad/s);
-    /// returns (left speeds, right speeds, odometry) completed: speeds as (t, omega_rad_s, bias_rad_s,
-    /// speed_m_s), odometry as (t, x_m, y_m, yaw_enu, v_m_s, yaw_rate_rad_s, s_left_m, s_right_m).
+    /// Interleaved samples of both wheels (t (N,) s, wheel_index (N,) 0 left / 1 right, gyro (N, 3) rad/s,
+    /// accelerometer (N, 3) m/s^2 with NaN rows, or None); returns (left speeds, right speeds, odometry)
+    /// completed: speeds as (t, omega_rad_s, bias_rad_s, speed_m_s), odometry as (t, x_m, y_m, yaw_enu, v_m_s,
+    /// yaw_rate_rad_s, s_left_m, s_right_m, yaw_rate_var, yaw_var).
+    #[pyo3(signature = (t_s, wheel_index, gyro_rad_s, accel_m_s2 = None))]
     fn feed<'py>(
         &mut self,
         py: Python<'py>,
         t_s: PyArrayLike1<'py, f64, AllowTypeChange>,
         wheel_index: PyArrayLike1<'py, u8, AllowTypeChange>,
         gyro_rad_s: PyArrayLike2<'py, f64, AllowTypeChange>,
+        accel_m_s2: Accel<'py>,
     ) -> PyResult<(Speeds<'py>, Speeds<'py>, Odom<'py>)> {
         let t = slice1(&t_s);
         let w = slice1(&wheel_index);
         let g = rows3("gyro_rad_s", &gyro_rad_s)?;
+        let a = accel_rows(&accel_m_s2)?;
         let (t, w, g): (&[f64], &[u8], &[f64]) = (&t, &w, &g);
+        let a = a.as_deref();
         let (inner, out) = (&mut self.inner, &mut self.out);
-        maybe_detach(py, t.len(), move || inner.feed(t, w, g, out)).map_err(to_py)?;
+        maybe_detach(py, t.len(), move || inner.feed(t, w, g, a, out)).map_err(to_py)?;
         let [left, right] = &mut self.out.speeds;
         let speeds = (speed_cols(py, left), speed_cols(py, right));
         let o = &mut self.out.odom;
@@ -225,6 +305,8 @@ impl PyOdometryPipeline {
             col(py, &o.yaw_rate_rad_s),
             col(py, &o.s_left_m),
             col(py, &o.s_right_m),
+            col(py, &o.yaw_rate_var_rad2_s2),
+            col(py, &o.yaw_var_rad2),
         );
         o.clear();
         Ok((speeds.0, speeds.1, odom))
@@ -233,6 +315,12 @@ impl PyOdometryPipeline {
     /// Anchors dead reckoning at (x_m, y_m, yaw_enu).
     fn set_origin(&mut self, x_m: f64, y_m: f64, yaw_enu: f64) -> PyResult<()> {
         self.inner.set_origin(x_m, y_m, yaw_enu).map_err(to_py)
+    }
+
+    /// Starts both wheels' in-plane estimators from what ``other``'s have learnt (tilt leak, mount, biases, noise):
+    /// the second pass of an offline drive then has them from its first sample.
+    fn seed_inplane_from(&mut self, other: PyRef<'_, Self>) {
+        self.inner.seed_inplane_from(&other.inner);
     }
 
     /// One wheel's counters (0 left, 1 right), as WheelPipeline.diagnostics.
@@ -247,13 +335,28 @@ impl PyOdometryPipeline {
         wheel_dict(py, p, p.diagnostics())
     }
 
-    /// Odometry counters: outputs, held_outputs (left, right), frozen_steps, pose, origin.
+    /// Odometry counters: outputs, held_outputs (left, right), frozen_steps, pose, origin, heading.
     fn diagnostics<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let d = self.inner.diagnostics();
         let out = PyDict::new(py);
         out.set_item("outputs", d.outputs)?;
         out.set_item("held_outputs", d.held_outputs)?;
         out.set_item("frozen_steps", d.frozen_steps)?;
+        let h = self.inner.heading();
+        let hd = h.diagnostics();
+        let heading = PyDict::new(py);
+        heading.set_item("yaw_source", h.settings().source.to_string())?;
+        heading.set_item("inplane_seen", h.inplane_seen())?;
+        heading.set_item("relative_scale", h.relative_scale())?;
+        heading.set_item("relative_scale_sigma", h.relative_scale_sigma())?;
+        heading.set_item("yaw_gain_error", h.yaw_gain_error())?;
+        heading.set_item("inplane_steps", hd.inplane_steps)?;
+        heading.set_item(
+            "corrected_differential_steps",
+            hd.corrected_differential_steps,
+        )?;
+        heading.set_item("fit_steps", hd.fit_steps)?;
+        out.set_item("heading", heading)?;
         let (x, y, yaw) = self.inner.pose();
         out.set_item("pose", [x, y, yaw])?;
         let (x, y, yaw) = self.inner.origin();
@@ -284,6 +387,7 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     c.set_item("MAX_LISTED", pipeline::MAX_LISTED)?;
     c.set_item("MAX_HELD_GAP_S", pipeline::MAX_HELD_GAP_S)?;
     c.set_item("MAX_ABS_TIME_S", pipeline::MAX_ABS_TIME_S)?;
+    c.set_item("INPLANE_ACCEL_MAX_AGE_S", pipeline::INPLANE_ACCEL_MAX_AGE_S)?;
     m.add("PIPELINE_CONSTANTS", c)?;
     Ok(())
 }

@@ -52,7 +52,8 @@ pub struct Samples {
     pub seq: Vec<u16>,
     /// Angular rate, rad/s.
     pub gyro_rad_s: Vec<[f64; 3]>,
-    /// Specific force, m/s^2; NaN when the packet carried no accelerometer (GYRO packets).
+    /// Specific force, m/s^2; NaN on the samples without an accelerometer sample (GYRO packets, and samples 1..
+    /// of GYRO_ACCEL packets).
     pub accel_m_s2: Vec<[f64; 3]>,
 }
 
@@ -214,7 +215,7 @@ pub struct Stats {
     pub cobs_errors: u64,
     /// Every byte (delimiter included) of a rejected frame, of garbage, or of an empty run (a lone 0x00).
     pub bytes_skipped: u64,
-    /// Valid frames carrying an invalid radio packet (version, reserved type or gyro scale, length) or a
+    /// Valid frames carrying an invalid radio packet (version, reserved gyro scale, length for its type) or a
     /// receiver status of the wrong length.
     pub bad_packets: u64,
     /// Valid frames of an unknown type.
@@ -545,18 +546,31 @@ impl FrameDecoder {
                     status,
                 });
             }
-            PacketType::Gyro | PacketType::Imu => {
+            PacketType::Gyro | PacketType::Imu | PacketType::GyroAccel => {
                 let dt_us = self.update_dt(h.node, cfg, t_node_us, n);
                 let gs = cfg.gyro_sensitivity_rad_s();
                 let acs = cfg.accel_sensitivity_m_s2();
                 let t0 = t_node_us as f64;
-                let imu = ptype == PacketType::Imu;
-                let stride = ptype.sample_len();
-                for (i, s) in payload.chunks_exact(stride).take(n).enumerate() {
-                    let c = |k: usize| f64::from(i16::from_le_bytes([s[2 * k], s[2 * k + 1]]));
-                    let gyro = [c(0) * gs, c(1) * gs, c(2) * gs];
-                    let accel = if imu {
-                        [c(3) * acs, c(4) * acs, c(5) * acs]
+                // The payload's int16 words (at most 12; its length was checked against n by samples_in): per
+                // sample gx gy gz, then ax ay az where the type carries the accelerometer on that sample (IMU:
+                // every sample; GYRO_ACCEL: sample 0 only).
+                let mut words = [0.0f64; (MAX_RADIO_PACKET_LEN - RADIO_HEADER_LEN) / 2];
+                for (w, b) in words.iter_mut().zip(payload.chunks_exact(2)) {
+                    *w = f64::from(i16::from_le_bytes([b[0], b[1]]));
+                }
+                let mut k = 0usize;
+                let mut next = |scale: f64| {
+                    let v = match words.get(k..k + 3) {
+                        Some(c) => [c[0] * scale, c[1] * scale, c[2] * scale],
+                        None => [f64::NAN; 3],
+                    };
+                    k += 3;
+                    v
+                };
+                for i in 0..n {
+                    let gyro = next(gs);
+                    let accel = if ptype.has_accel(i) {
+                        next(acs)
                     } else {
                         [f64::NAN; 3]
                     };
@@ -719,6 +733,47 @@ mod tests {
         assert!(t.windows(2).all(|w| w[1] > w[0]));
         let dt = t[199] - t[198];
         assert!((dt - 1.0 / 1660.0).abs() < 2e-6, "dt {dt}");
+    }
+
+    #[test]
+    fn gyro_accel_packets_carry_the_accelerometer_on_their_first_sample() {
+        let mut enc = FrameEncoder::new(1, 2000, 16, 1660).unwrap();
+        let dt = 1e6 / 1660.0;
+        let mut bytes = Vec::new();
+        let mut truth = Vec::new();
+        for k in 0..40usize {
+            let n = if k == 7 { 1 } else { 3 }; // a short packet now and then
+            let g: Vec<[f64; 3]> = (0..n).map(|i| [0.02 * (k + i) as f64, 1.0, -2.0]).collect();
+            let a = [9.0, -0.1 * k as f64, 3.0];
+            let t0 = truth.len();
+            let t = 5_000 + (t0 as f64 * dt) as u32;
+            bytes.extend_from_slice(
+                enc.encode_gyro_accel(t, t + 2000, &g, &a)
+                    .unwrap()
+                    .as_bytes(),
+            );
+            truth.extend(g.into_iter().enumerate().map(|(i, g)| (g, (i == 0).then_some(a))));
+        }
+        let (dec, out, events) = decode(&bytes);
+        assert!(events.is_empty());
+        assert_eq!(out.len(), truth.len());
+        assert_eq!(dec.stats().bad_packets, 0);
+        let (glsb, alsb) = (70e-3_f64.to_radians(), 0.488e-3 * 9.806_65);
+        for (i, (g, a)) in truth.iter().enumerate() {
+            for k in 0..3 {
+                assert!((out.gyro_rad_s[i][k] - g[k]).abs() <= glsb / 2.0 + 1e-12);
+                match a {
+                    Some(a) => assert!((out.accel_m_s2[i][k] - a[k]).abs() <= alsb / 2.0 + 1e-12),
+                    None => assert!(out.accel_m_s2[i][k].is_nan()),
+                }
+            }
+        }
+        let with_accel = out.accel_m_s2.iter().filter(|a| a[0].is_finite()).count();
+        assert_eq!(with_accel, 40);
+        // 3 samples a packet: the interval estimate is (t_k - t_k-1) / 3, the times increase evenly
+        let t = &out.t_node_s;
+        assert!(t.windows(2).all(|w| w[1] > w[0]));
+        assert!((t[t.len() - 1] - t[t.len() - 2] - 1.0 / 1660.0).abs() < 2e-6);
     }
 
     #[test]
@@ -926,7 +981,10 @@ mod tests {
         };
         let mut s = Vec::new();
         s.extend(with(&|p| p[0] = (2 << 6) | p[0] & 0x3F)); // version 2
-        s.extend(with(&|p| p[0] |= 3 << 4)); // reserved type
+        s.extend(with(&|p| {
+            p[0] |= 3 << 4;
+            p.truncate(14);
+        })); // GYRO_ACCEL of 14 bytes: no room for its accelerometer
         s.extend(with(&|p| p[7] = (p[7] & !7) | 5)); // reserved gyro scale
         s.extend(with(&|p| p.push(1))); // 21 bytes: no GYRO length
         s.extend(with(&|p| p[0] = (p[0] & 0xCF) | (2 << 4))); // STATUS of the wrong length

@@ -7,8 +7,8 @@ use crate::crc::crc16_ccitt;
 use crate::error::{Error, Result};
 use crate::protocol::{
     Cfg, NodeStatus, PacketType, RadioHeader, ReceiverStatus, FRAME_RADIO, FRAME_RECEIVER_STATUS,
-    MAX_ENCODED_FRAME_LEN, MAX_GYRO_SAMPLES, MAX_IMU_SAMPLES, MAX_NODE_ID, MAX_RADIO_PACKET_LEN,
-    MAX_RAW_FRAME_LEN, PROTOCOL_VERSION, RADIO_HEADER_LEN, RX_TIME_LEN,
+    MAX_ENCODED_FRAME_LEN, MAX_GYRO_ACCEL_SAMPLES, MAX_GYRO_SAMPLES, MAX_IMU_SAMPLES, MAX_NODE_ID,
+    MAX_RADIO_PACKET_LEN, MAX_RAW_FRAME_LEN, PROTOCOL_VERSION, RADIO_HEADER_LEN, RX_TIME_LEN,
 };
 
 /// One encoded serial frame (COBS plus the 0x00 delimiter), held inline: encoding never allocates.
@@ -209,6 +209,57 @@ impl FrameEncoder {
         Ok(o)
     }
 
+    /// Packs one GYRO_ACCEL packet (without framing) into `out`, returning its length: 1..3 gyro samples and
+    /// the accelerometer sample taken with the first (`g0 a0 g1 g2` on the wire). Does not advance `seq`.
+    pub fn pack_gyro_accel(
+        &self,
+        t_node_us: u32,
+        gyro_rad_s: &[[f64; 3]],
+        accel_m_s2: &[f64; 3],
+        out: &mut [u8; MAX_RADIO_PACKET_LEN],
+    ) -> Result<usize> {
+        let n = gyro_rad_s.len();
+        if !(1..=MAX_GYRO_ACCEL_SAMPLES).contains(&n) {
+            return Err(Error::Frame(format!(
+                "GyroAccel packet carries 1..{MAX_GYRO_ACCEL_SAMPLES} gyro samples, got {n}"
+            )));
+        }
+        out[..RADIO_HEADER_LEN]
+            .copy_from_slice(&self.header(PacketType::GyroAccel, t_node_us).pack());
+        let gs = self.cfg.gyro_sensitivity_rad_s();
+        let as_ = self.cfg.accel_sensitivity_m_s2();
+        let mut o = RADIO_HEADER_LEN;
+        for (i, g) in gyro_rad_s.iter().enumerate() {
+            for &v in g {
+                out[o..o + 2].copy_from_slice(&quantise(v, gs)?.to_le_bytes());
+                o += 2;
+            }
+            if i == 0 {
+                for &v in accel_m_s2 {
+                    out[o..o + 2].copy_from_slice(&quantise(v, as_)?.to_le_bytes());
+                    o += 2;
+                }
+            }
+        }
+        Ok(o)
+    }
+
+    /// One GYRO_ACCEL packet framed as the receiver sends it (see [`FrameEncoder::pack_gyro_accel`]). Advances
+    /// `seq`.
+    pub fn encode_gyro_accel(
+        &mut self,
+        t_node_us: u32,
+        rx_t_us: u32,
+        gyro_rad_s: &[[f64; 3]],
+        accel_m_s2: &[f64; 3],
+    ) -> Result<EncodedFrame> {
+        let mut packet = [0u8; MAX_RADIO_PACKET_LEN];
+        let len = self.pack_gyro_accel(t_node_us, gyro_rad_s, accel_m_s2, &mut packet)?;
+        let frame = encode_radio_frame(rx_t_us, &packet[..len])?;
+        self.seq = self.seq.wrapping_add(1);
+        Ok(frame)
+    }
+
     /// One data packet framed as the receiver sends it (see [`FrameEncoder::pack_data`]). Advances `seq`.
     pub fn encode(
         &mut self,
@@ -224,22 +275,23 @@ impl FrameEncoder {
         Ok(frame)
     }
 
-    /// One data packet from raw int16 counts (GYRO: rows of 3, IMU: rows of 6), framed. Advances `seq`.
+    /// One data packet from raw int16 counts, one row per sample in wire order (GYRO: rows of 3; IMU: rows of
+    /// 6; GYRO_ACCEL: a row of 6, gyro then accelerometer, then rows of 3), framed. Advances `seq`.
     pub fn encode_counts(
         &mut self,
         t_node_us: u32,
         rx_t_us: u32,
-        imu: bool,
+        ptype: PacketType,
         counts: &[&[i16]],
     ) -> Result<EncodedFrame> {
-        let (ptype, width, max) = if imu {
-            (PacketType::Imu, 6, MAX_IMU_SAMPLES)
-        } else {
-            (PacketType::Gyro, 3, MAX_GYRO_SAMPLES)
-        };
-        if !(1..=max).contains(&counts.len()) || counts.iter().any(|row| row.len() != width) {
+        let max = ptype.max_samples();
+        let width = |i: usize| if ptype.has_accel(i) { 6 } else { 3 };
+        if ptype == PacketType::Status
+            || !(1..=max).contains(&counts.len())
+            || counts.iter().enumerate().any(|(i, row)| row.len() != width(i))
+        {
             return Err(Error::Frame(format!(
-                "{ptype:?} packet needs 1..{max} rows of {width} counts"
+                "{ptype:?} packet needs 1..{max} rows of counts (6 where the sample has an accelerometer, else 3)"
             )));
         }
         let mut packet = [0u8; MAX_RADIO_PACKET_LEN];
@@ -312,10 +364,58 @@ mod tests {
             .encode(0, 0, &[[0.0; 3]; 2], Some(&[[0.0; 3]; 1]))
             .is_err());
         assert!(e.encode(0, 0, &[[f64::NAN, 0.0, 0.0]], None).is_err());
-        assert!(e.encode_counts(0, 0, false, &[&[1, 2]]).is_err());
+        assert!(e
+            .encode_counts(0, 0, PacketType::Gyro, &[&[1, 2]])
+            .is_err());
+        assert!(e
+            .encode_counts(0, 0, PacketType::GyroAccel, &[&[1, 2, 3]])
+            .is_err());
+        assert!(e
+            .encode_counts(0, 0, PacketType::GyroAccel, &[&[1, 2, 3, 4, 5, 6], &[1, 2, 3, 4, 5, 6]])
+            .is_err());
+        assert!(e
+            .encode_counts(0, 0, PacketType::Status, &[&[1, 2, 3]])
+            .is_err());
+        assert!(e.encode_gyro_accel(0, 0, &[], &[0.0; 3]).is_err());
+        assert!(e.encode_gyro_accel(0, 0, &[[0.0; 3]; 4], &[0.0; 3]).is_err());
+        assert!(e
+            .encode_gyro_accel(0, 0, &[[0.0; 3]], &[f64::NAN, 0.0, 0.0])
+            .is_err());
         assert_eq!(e.seq(), 0, "failed encodes must not advance seq");
         assert!(encode_radio_frame(0, &[0u8; 7]).is_err());
         assert!(encode_radio_frame(0, &[0u8; 33]).is_err());
+    }
+
+    #[test]
+    fn gyro_accel_layout_and_counts_path_agree() {
+        let e = FrameEncoder::new(2, 2000, 16, 1660).unwrap();
+        let gs = e.cfg().gyro_sensitivity_rad_s();
+        let acs = e.cfg().accel_sensitivity_m_s2();
+        let g = [[1.0, 2.0, 3.0], [4.0, 5.0, 6.0], [-7.0, -8.0, -9.0]].map(|r| r.map(|c| c * gs));
+        let a = [100.0, -200.0, 32767.0].map(|c| c * acs);
+        let mut out = [0u8; MAX_RADIO_PACKET_LEN];
+        for n in 1..=3 {
+            let len = e.pack_gyro_accel(77, &g[..n], &a, &mut out).unwrap();
+            assert_eq!(len, PacketType::GyroAccel.packet_len(n));
+            assert_eq!(out[0], (1 << 6) | (3 << 4) | 2);
+            let words: Vec<i16> = out[8..len]
+                .chunks_exact(2)
+                .map(|b| i16::from_le_bytes([b[0], b[1]]))
+                .collect();
+            let want = [1, 2, 3, 100, -200, 32767, 4, 5, 6, -7, -8, -9];
+            assert_eq!(words, want[..6 + 3 * (n - 1)]);
+        }
+        let mut e2 = e.clone();
+        let si = e2.clone().encode_gyro_accel(77, 99, &g, &a).unwrap();
+        let raw = e2
+            .encode_counts(
+                77,
+                99,
+                PacketType::GyroAccel,
+                &[&[1, 2, 3, 100, -200, 32767], &[4, 5, 6], &[-7, -8, -9]],
+            )
+            .unwrap();
+        assert_eq!(si, raw);
     }
 
     #[test]
@@ -337,9 +437,14 @@ mod tests {
             .unwrap();
         assert!(f.as_bytes().len() <= MAX_ENCODED_FRAME_LEN);
         assert_eq!(e.seq(), 1);
+        let f = e
+            .encode_gyro_accel(123, 456, &[[0.1, -0.2, 0.3]; 3], &[9.8, 0.0, -1.0])
+            .unwrap();
+        assert!(f.as_bytes().len() <= MAX_ENCODED_FRAME_LEN);
+        assert_eq!(e.seq(), 2);
         let f = e.encode_status(1, 2, &NodeStatus::default()).unwrap();
         assert_eq!(f.as_bytes().len(), 28);
-        assert_eq!(e.seq(), 2);
+        assert_eq!(e.seq(), 3);
         let r = encode_receiver_status(&ReceiverStatus::default()).unwrap();
         assert_eq!(r.as_bytes().len(), 21);
     }

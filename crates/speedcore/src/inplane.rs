@@ -5,8 +5,9 @@
 //! [`InPlaneYaw`] tracks the up direction with a phase-locked Kalman filter on the integrated axle rate, removes
 //! what an off-centre mount adds to the accelerometer (centripetal and tangential terms, mount offset estimated
 //! online), removes the in-plane gyro bias (standstill and rolling) and the axle-rate leak of a tilted sensor
-//! (estimated while rolling), and projects the in-plane rate on up. Equation numbers (I1 ...) are those of
-//! docs/inplane.md.
+//! (estimated while rolling), and projects the gyro on the true up direction in 3-D: up is orthogonal to the
+//! true axle, which the leak gives, so it has a small component along the sensor's axle axis (eq. I11).
+//! Equation numbers (I1 ...) are those of docs/inplane.md.
 //!
 //! In-plane vectors are complex numbers `z = v[e1] + i v[e2]` in the sensor's in-plane basis `(e1, e2)`, chosen
 //! so that `e1 x e2` is the signed axle axis (forward rolling positive, i.e. the vehicle's left): multiplying by
@@ -131,6 +132,8 @@ pub struct InPlaneSample {
     pub yaw_rate_rad_s: f64,
     /// Its variance, (rad/s)^2; infinite when `yaw_rate_rad_s` is NaN (eq. I13).
     pub variance_rad2_s2: f64,
+    /// The white part of that variance, `sigma_n^2` of eq. I13 ((rad/s)^2; averages out over samples, eq. I16).
+    pub noise_variance_rad2_s2: f64,
     /// The axle rate corrected for the standstill axle bias and the tilt, `(omega_axle - b_axle) / cos(tilt)`,
     /// rad/s (eq. I15); NaN when invalid.
     pub axle_rate_rad_s: f64,
@@ -145,6 +148,7 @@ impl InPlaneSample {
         Self {
             yaw_rate_rad_s: f64::NAN,
             variance_rad2_s2: f64::INFINITY,
+            noise_variance_rad2_s2: f64::INFINITY,
             axle_rate_rad_s: f64::NAN,
             standstill: false,
             saturated,
@@ -448,7 +452,8 @@ impl InPlaneYaw {
         self.update_with_standstill(t_s, gyro_rad_s, accel_m_s2, None)
     }
 
-    /// One sample; `standstill` overrides the internal detection when given. A non-finite accelerometer sample
+    /// One sample; `standstill` replaces the internal detection when given (its window is then not fed: a caller
+    /// flags every sample or none). A non-finite accelerometer sample
     /// is allowed (the phase is then propagated from the axle rate only); a non-finite time or gyro sample, or
     /// time not increasing, is invalid (NaN output, state kept); a saturated gyro sample gives NaN and is
     /// counted (eq. I14).
@@ -502,26 +507,27 @@ impl InPlaneYaw {
             self.alpha_rad_s2 = 0.0;
         }
 
-        // standstill: detected on the trailing window, or flagged
-        let detected = self.still.push(
-            t_s,
-            gyro_rad_s,
-            self.s.standstill_window_s,
-            self.s.standstill_threshold_rad_s,
-        );
-        // a quiet window, and this sample's axle rate at the window mean and at the known axle bias (the
-        // first samples of a wheel starting to roll still sit in a quiet window)
-        let thr = self.s.standstill_threshold_rad_s;
-        let near_bias = self.axle_bias_n == 0.0 || (omega_raw - self.axle_bias_rad_s).abs() < thr;
-        let is_still = standstill.unwrap_or_else(|| {
-            detected.is_some_and(|(quiet, mean)| {
-                let mean_axle = self.sign * mean[self.i_axle];
-                quiet
-                    && near_bias
-                    && mean_axle.abs() < STANDSTILL_MAX_AXLE_RAD_S
-                    && (omega_raw - mean_axle).abs() < thr
-            })
-        });
+        // standstill: flagged, or detected on the trailing window: a quiet window, and this sample's axle rate
+        // at the window mean and at the known axle bias (the first samples of a wheel starting to roll still sit
+        // in a quiet window)
+        let is_still = match standstill {
+            Some(flag) => flag,
+            None => {
+                let thr = self.s.standstill_threshold_rad_s;
+                let detected = self
+                    .still
+                    .push(t_s, gyro_rad_s, self.s.standstill_window_s, thr);
+                let near_bias =
+                    self.axle_bias_n == 0.0 || (omega_raw - self.axle_bias_rad_s).abs() < thr;
+                detected.is_some_and(|(quiet, mean)| {
+                    let mean_axle = self.sign * mean[self.i_axle];
+                    quiet
+                        && near_bias
+                        && mean_axle.abs() < STANDSTILL_MAX_AXLE_RAD_S
+                        && (omega_raw - mean_axle).abs() < thr
+                })
+            }
+        };
         let omega = if is_still {
             self.standstill_samples += 1;
             self.axle_bias_n = (self.axle_bias_n + 1.0).min(AXLE_BIAS_MEMORY);
@@ -571,6 +577,7 @@ impl InPlaneYaw {
         let g = self.to_c(gyro_rad_s);
         let gc = g - self.bias - self.leak * omega;
         let proj = gc * up.conj();
+        let q = (self.leak * up.conj()).re; // eq. I11a
         let rolling = omega.abs() > self.s.min_rolling_rate_rad_s && self.locked;
         if rolling {
             // eq. I13: the component across up carries no yaw: its power is the noise
@@ -582,11 +589,11 @@ impl InPlaneYaw {
         self.gyro_rhs[0] *= forget;
         self.gyro_rhs[1] *= forget;
         if is_still || rolling {
-            // at standstill the yaw rate is zero; rolling, the yaw along up is taken out
+            // at standstill the yaw rate is zero; rolling, the yaw term of eq. I2 is taken out
             let (y, w) = if is_still {
                 (g, STILL_WEIGHT)
             } else {
-                (g - up * proj.re, 1.0)
+                (g - (up + self.leak * q) * (proj.re / (1.0 + q * q)), 1.0)
             };
             let w = w / self.s.gyro_noise_rad_s.powi(2);
             self.gyro_info += Matrix2::new(w, w * omega, w * omega, w * omega * omega);
@@ -595,7 +602,8 @@ impl InPlaneYaw {
         }
         self.solve_gyro();
         let gc = g - self.bias - self.leak * omega;
-        let yaw_rate_rad_s = (gc * up.conj()).re; // eq. I11
+        let q = (self.leak * up.conj()).re;
+        let yaw_rate_rad_s = (gc * up.conj()).re / (1.0 + q * q).sqrt(); // eq. I11
 
         // eq. I13: variance
         let x = Vector2::new(1.0, omega);
@@ -606,6 +614,7 @@ impl InPlaneYaw {
         InPlaneSample {
             yaw_rate_rad_s,
             variance_rad2_s2,
+            noise_variance_rad2_s2: self.noise_var_rad2_s2,
             axle_rate_rad_s: omega / self.axle_scale(), // eq. I15
             standstill: is_still,
             saturated: false,

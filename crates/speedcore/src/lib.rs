@@ -10,7 +10,8 @@
 //! - [`noise`], [`bias_init`], [`kalman_rate`], [`rls_rate`], [`odometry`]: the estimators of section III of
 //!   Shah et al. (static bias KF, eqs. 1-3; 2-state KF, eqs. 4-12; RLS, eqs. 13-14) and dead reckoning (eq. 16).
 //! - [`inplane`]: per-wheel vehicle yaw rate from the rim gyro's in-plane axes, the accelerometer giving up
-//!   (docs/inplane.md, eqs. I1-I15).
+//!   (docs/inplane.md, eqs. I1-I15); [`heading`]: dead reckoning's heading from both wheels' in-plane rates and the
+//!   differential corrected by the wheels' relative scale fitted online (eqs. I16-I22).
 #![forbid(unsafe_code)]
 
 pub mod error;
@@ -24,6 +25,7 @@ pub mod protocol;
 pub mod bias_init;
 pub mod clock;
 pub mod continuity;
+pub mod heading;
 pub mod inplane;
 pub mod kalman_rate;
 pub mod noise;

@@ -172,6 +172,20 @@ impl DeadReckoning {
         (self.x_m, self.y_m, self.yaw_rad)
     }
 
+    /// Eq. 16 with the heading increment given (from another yaw source than the wheel distances, docs/inplane.md
+    /// eq. I22): distance `ds_m` (m) along the midpoint heading, heading turned by `dyaw_rad`. A step with a
+    /// non-finite value is ignored.
+    #[inline]
+    pub fn update_heading(&mut self, ds_m: f64, dyaw_rad: f64) -> (f64, f64, f64) {
+        if ds_m.is_finite() && dyaw_rad.is_finite() {
+            let (s, c) = (self.yaw_rad + 0.5 * dyaw_rad).sin_cos();
+            self.x_m += ds_m * c;
+            self.y_m += ds_m * s;
+            self.yaw_rad = wrap_angle(self.yaw_rad + dyaw_rad);
+        }
+        (self.x_m, self.y_m, self.yaw_rad)
+    }
+
     /// A batch of increments; writes the pose after each step. All slices must have the same length.
     pub fn process(
         &mut self,
@@ -281,6 +295,13 @@ mod tests {
         }
         assert!(yaw.iter().all(|&v| v > -PI && v <= PI));
         assert!(yaw.iter().any(|&v| v < 0.0)); // it did cross +-pi
+                                               // the heading increment given: the same arithmetic as eq. 16's own
+        let mut c = DeadReckoning::new(0.3, 0.0, 0.0, 3.0).unwrap();
+        for i in 0..500 {
+            let got = c.update_heading(0.5 * (l[i] + r[i]), (r[i] - l[i]) / 0.3);
+            assert_eq!(got, (x[i], y[i], yaw[i]));
+        }
+        assert_eq!(c.update_heading(1.0, f64::NAN), c.pose());
         let p = b.pose();
         assert_eq!(b.update(f64::NAN, 1.0), p);
         assert!(a.process(&l, &r[..10], &mut x, &mut y, &mut yaw).is_err());

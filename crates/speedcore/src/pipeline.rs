@@ -30,11 +30,23 @@
 //!    The intervals end on the odometry grid, so a wheel's speed and the odometry row of the same grid point
 //!    complete with the same sample (one publication burst per period in the daemon).
 //!
+//! With in-plane settings (`WheelSettings::inplane`; [`OdometryPipeline::with_heading`] sets them unless the yaw
+//! source is `differential`), a wheel also runs an [`InPlaneYaw`] (docs/inplane.md) from its first finite
+//! accelerometer sample on (the accelerometer is optional per sample: NaN rows are allowed), flagged with the
+//! standstill of step 2. From then on its axle rate is corrected by the estimator's axle scale `cos(tilt)`
+//! (eq. I15: step 4's rate divided by it), and the in-plane yaw rate of every locked sample up to
+//! [`INPLANE_ACCEL_MAX_AGE_S`] after an accelerometer sample, weighted by its inverse variance, is integrated like
+//! step 5's integrals (eq. I16).
+//!
 //! Both wheels: each wheel's cumulative distance (integral times radius) is interpolated at the grid points
-//! `t_j`; the increments drive [`DeadReckoning`] (eq. 16). Steps overlapping a long gap of either wheel (or
-//! beyond a wheel's last sample) are frozen (both increments zero: holding one wheel while the other rolls would
-//! invent a turn). The grid advances once both wheels have reached `t_j`, or one wheel is [`SILENT_WHEEL_S`]
-//! ahead of the other (the silent wheel's distance held).
+//! `t_j`; the increments drive [`DeadReckoning`] (eq. 16). The heading comes from [`HeadingFilter`] (eqs.
+//! I16-I22): the wheels' in-plane rates over the step and the differential corrected by the online relative
+//! scale, by inverse variances; exactly eq. 16 for the source `differential` and until an in-plane rate comes
+//! in (a stream without accelerometer gives the outputs of eq. 16 bit for bit). Each row carries the yaw-rate
+//! variance of its step and the heading variance accumulated since the origin. Steps overlapping a long gap of
+//! either wheel (or beyond a wheel's last sample) are frozen (both increments zero: holding one wheel while the
+//! other rolls would invent a turn). The grid advances once both wheels have reached `t_j`, or one wheel is
+//! [`SILENT_WHEEL_S`] ahead of the other (the silent wheel's distance held).
 //!
 //! Everything is evaluated sample by sample with the state carried across calls, so any chunking of the input
 //! gives bit-identical outputs and diagnostics.
@@ -42,6 +54,8 @@ use std::collections::VecDeque;
 
 use crate::bias_init::BiasInit;
 use crate::error::{Error, Result};
+use crate::heading::{HeadingFilter, HeadingSettings, YawRate, YawSource};
+use crate::inplane::{InPlaneCalibration, InPlaneSettings, InPlaneYaw};
 use crate::kalman_rate::KalmanRate;
 use crate::noise::{positive, GyroNoise};
 use crate::odometry::{AxleAxis, DeadReckoning};
@@ -72,6 +86,10 @@ pub const MAX_LISTED: usize = 50;
 /// Over a silence of both wheels longer than this (s: a host clock step, the receiver unplugged) the odometry
 /// emits held rows for its last this-many seconds only; the steps before are counted in `frozen_steps`.
 pub const MAX_HELD_GAP_S: f64 = 10.0;
+/// A wheel's in-plane yaw rate is used up to this long (s) after its last accelerometer sample (in between, its
+/// phase runs on the axle rate alone, eq. I7; beyond, the phase is not trusted: the corrected differential takes
+/// over, eq. I20).
+pub const INPLANE_ACCEL_MAX_AGE_S: f64 = 1.0;
 /// Sample times beyond this magnitude (s; POSIX time is about 1.8e9) are not believable: dropped as invalid.
 pub const MAX_ABS_TIME_S: f64 = 1e11;
 
@@ -112,6 +130,9 @@ pub struct WheelSettings {
     pub standstill_threshold_rad_s: f64,
     /// Shortest standstill run (detection window counted) that re-seeds the rate filter's bias, s (>= 0).
     pub bias_init_min_s: f64,
+    /// The in-plane yaw estimator to run from the first accelerometer sample on (None: the accelerometer is
+    /// ignored). Its standstill settings are not used: it is flagged with this pipeline's standstill.
+    pub inplane: Option<InPlaneSettings>,
 }
 
 /// `x` rounded to the nearest integer, ties to even (numpy's `rint`), for |x| <= 2^51: adding and subtracting
@@ -314,6 +335,9 @@ pub struct DistanceSample {
     pub s_m: f64,
     /// Long gaps (above `GAP_BRIDGE_S`) ending at or before this sample.
     pub long_gaps: u64,
+    /// Running integrals of the in-plane yaw rate (eq. I16): of `w`, `w psi_dot`, `w (var - sigma_n^2)` and
+    /// `w sigma_n^2` with `w = 1 / var` over the locked samples; zeros before the in-plane estimator starts.
+    pub inplane: [f64; 4],
 }
 
 /// One wheel's outputs at the output rate (appended by `feed`).
@@ -386,6 +410,8 @@ pub struct WheelDiagnostics {
     pub outputs: u64,
     /// Outputs skipped because a long gap overlapped their interval.
     pub outputs_skipped_gap: u64,
+    /// Accepted samples with a finite accelerometer row.
+    pub accel_samples: u64,
 }
 
 /// Per-wheel estimation: axle rate, standstill, bias initialisation (eqs. 1-3), rate filter (eqs. 4-12 or
@@ -411,6 +437,11 @@ pub struct WheelPipeline {
     theta_last_rad: f64,
     beta_last_rad: f64,
     long_gaps_total: u64,
+    inplane: Option<InPlaneYaw>,
+    inplane_seed: Option<InPlaneCalibration>, // what the in-plane estimator starts from (another run's)
+    inplane_last: [f64; 4], // the in-plane integrands at the last sample (eq. I16)
+    t_accel_last_s: f64,
+    inplane_sum: [f64; 4],
     buf: VecDeque<IntegralSample>,
     j_next: Option<i64>,
     next_upper_edge_s: f64, // (j_next + 1) / rate: the newest sample must reach it to complete an output
@@ -433,6 +464,9 @@ impl WheelPipeline {
                 "bias_init_min_s: must be finite and >= 0, got {}",
                 settings.bias_init_min_s
             )));
+        }
+        if let Some(s) = &settings.inplane {
+            InPlaneYaw::new(s.clone())?; // checks the settings
         }
         let (axle_index, axle_sign) = settings.axle_axis.index_and_sign();
         let window_n = round_at_least(settings.standstill_window_s * fs, 3);
@@ -480,6 +514,11 @@ impl WheelPipeline {
             theta_last_rad: 0.0,
             beta_last_rad: 0.0,
             long_gaps_total: 0,
+            inplane: None,
+            inplane_seed: None,
+            inplane_last: [0.0; 4],
+            t_accel_last_s: f64::NEG_INFINITY,
+            inplane_sum: [0.0; 4],
             buf: VecDeque::new(),
             j_next: None,
             next_upper_edge_s: f64::NEG_INFINITY,
@@ -508,12 +547,44 @@ impl WheelPipeline {
         &self.diag
     }
 
-    /// Processes samples (`t_s` on the common clock, s; `gyro_xyz` row-major (x, y, z) rad/s) and appends the
-    /// outputs they complete to `out`.
-    pub fn feed(&mut self, t_s: &[f64], gyro_xyz: &[f64], out: &mut SpeedOutputs) -> Result<()> {
-        check_rows(t_s.len(), gyro_xyz.len())?;
-        for (&t, g) in t_s.iter().zip(gyro_xyz.chunks_exact(3)) {
-            self.step(t, [g[0], g[1], g[2]], out);
+    /// The in-plane yaw estimator (None before the first accelerometer sample, or without in-plane settings).
+    pub fn inplane(&self) -> Option<&InPlaneYaw> {
+        self.inplane.as_ref()
+    }
+
+    /// Starts the in-plane estimator from ``cal`` (another run's [`InPlaneYaw::calibration`], e.g. the first pass
+    /// of an offline drive, so the second has the tilt leak and mount from its first sample on); a running
+    /// estimator takes it at once.
+    pub fn seed_inplane(&mut self, cal: Option<InPlaneCalibration>) {
+        if let (Some(ip), Some(c)) = (&mut self.inplane, &cal) {
+            ip.set_calibration(c);
+        }
+        self.inplane_seed = cal;
+    }
+
+    /// Sets the in-plane settings (None: the accelerometer is ignored, a running estimator dropped).
+    fn set_inplane(&mut self, settings: Option<InPlaneSettings>) -> Result<()> {
+        if let Some(s) = &settings {
+            InPlaneYaw::new(s.clone())?;
+        } else {
+            self.inplane = None;
+        }
+        self.settings.inplane = settings;
+        Ok(())
+    }
+
+    /// Processes samples (`t_s` on the common clock, s; `gyro_xyz` row-major (x, y, z) rad/s; `accel_xyz`
+    /// row-major m/s^2, NaN rows where none, or None) and appends the outputs they complete to `out`.
+    pub fn feed(
+        &mut self,
+        t_s: &[f64],
+        gyro_xyz: &[f64],
+        accel_xyz: Option<&[f64]>,
+        out: &mut SpeedOutputs,
+    ) -> Result<()> {
+        check_rows(t_s.len(), gyro_xyz.len(), accel_xyz.map(<[f64]>::len))?;
+        for (i, (&t, g)) in t_s.iter().zip(gyro_xyz.chunks_exact(3)).enumerate() {
+            self.step(t, [g[0], g[1], g[2]], accel_row(accel_xyz, i), out);
         }
         Ok(())
     }
@@ -605,6 +676,7 @@ impl WheelPipeline {
         &mut self,
         t_s: f64,
         gyro_rad_s: [f64; 3],
+        accel_m_s2: [f64; 3],
         out: &mut SpeedOutputs,
     ) -> Option<DistanceSample> {
         if !(t_s.abs() <= MAX_ABS_TIME_S
@@ -651,10 +723,44 @@ impl WheelPipeline {
             bias_rad_s = b;
         }
 
+        // the in-plane yaw rate (docs/inplane.md), flagged with this standstill, and the tilt's axle scale
+        let accel_ok = accel_m_s2.iter().all(|v| v.is_finite());
+        let mut q_inplane = [0.0; 4];
+        if accel_ok {
+            self.diag.accel_samples += 1;
+            self.t_accel_last_s = t_s;
+            if self.inplane.is_none() {
+                if let Some(s) = &self.settings.inplane {
+                    self.inplane = Some(
+                        match &self.inplane_seed {
+                            Some(cal) => InPlaneYaw::with_calibration(s.clone(), cal),
+                            None => InPlaneYaw::new(s.clone()),
+                        }
+                        .expect("settings checked"),
+                    );
+                }
+            }
+        }
+        if let Some(ip) = &mut self.inplane {
+            let y =
+                ip.update_with_standstill(t_s, gyro_rad_s, accel_m_s2, Some(still_bias.is_some()));
+            let var = y.variance_rad2_s2;
+            let recent = t_s - self.t_accel_last_s <= INPLANE_ACCEL_MAX_AGE_S;
+            if recent && ip.locked() && y.yaw_rate_rad_s.is_finite() && var > 0.0 && var.is_finite()
+            {
+                // eq. I16: the integrands w, w psi_dot, w (var - sigma_n^2), w sigma_n^2 with w = 1 / var
+                let var_n = y.noise_variance_rad2_s2.min(var);
+                let w = 1.0 / var;
+                q_inplane = [w, w * y.yaw_rate_rad_s, w * (var - var_n), w * var_n];
+            }
+            omega_rad_s /= ip.axle_scale(); // eq. I15
+        }
+
         // running integrals, trapezoids on the wheel's own timestamps; long gaps not bridged
         let dt_s = if first_ever { 0.0 } else { t_s - self.t_last_s };
         let mut d_theta = 0.5 * (self.omega_last_rad_s + omega_rad_s) * dt_s;
         let mut d_beta = 0.5 * (self.bias_last_rad_s + bias_rad_s) * dt_s;
+        let mut bridge = true;
         if dt_s > GAP_FACTOR * self.period_s {
             self.diag.gaps += 1;
             self.diag.gap_lost_s += dt_s - self.period_s;
@@ -662,6 +768,7 @@ impl WheelPipeline {
         if dt_s > GAP_BRIDGE_S {
             d_theta = 0.0;
             d_beta = 0.0;
+            bridge = false;
             self.long_gaps_total += 1;
             self.diag.long_gaps += 1;
             self.diag.long_gaps_held_s += dt_s;
@@ -679,6 +786,14 @@ impl WheelPipeline {
         self.bias_last_rad_s = bias_rad_s;
         self.theta_last_rad = theta_rad;
         self.beta_last_rad = beta_rad;
+        if self.inplane.is_some() {
+            if bridge {
+                for (k, sum) in self.inplane_sum.iter_mut().enumerate() {
+                    *sum += 0.5 * (self.inplane_last[k] + q_inplane[k]) * dt_s;
+                }
+            }
+            self.inplane_last = q_inplane;
+        }
         self.buf.push_back(IntegralSample {
             t_s,
             theta_rad,
@@ -690,6 +805,7 @@ impl WheelPipeline {
             t_s,
             s_m: theta_rad * self.settings.radius_m,
             long_gaps: self.long_gaps_total,
+            inplane: self.inplane_sum,
         })
     }
 
@@ -741,14 +857,28 @@ impl WheelPipeline {
     }
 }
 
-fn check_rows(n_t: usize, n_gyro_values: usize) -> Result<()> {
+fn check_rows(n_t: usize, n_gyro_values: usize, n_accel_values: Option<usize>) -> Result<()> {
     if n_gyro_values != 3 * n_t {
         return Err(Error::Parameter(format!(
             "t_s has {n_t} samples but gyro_rad_s {} values (length must be 3 per sample)",
             n_gyro_values
         )));
     }
+    if let Some(n) = n_accel_values.filter(|&n| n != 3 * n_t) {
+        return Err(Error::Parameter(format!(
+            "t_s has {n_t} samples but accel_m_s2 {n} values (length must be 3 per sample)"
+        )));
+    }
     Ok(())
+}
+
+/// Row `i` of row-major accelerometer samples, NaN without any.
+#[inline]
+fn accel_row(accel_xyz: Option<&[f64]>, i: usize) -> [f64; 3] {
+    match accel_xyz {
+        Some(a) => [a[3 * i], a[3 * i + 1], a[3 * i + 2]],
+        None => [f64::NAN; 3],
+    }
 }
 
 // ------------------------------------------------------------------------------------------ both wheels
@@ -766,12 +896,17 @@ pub struct OdometryOutputs {
     pub yaw_enu_rad: Vec<f64>,
     /// Speed over the grid step (m/s).
     pub v_m_s: Vec<f64>,
-    /// Yaw rate over the grid step (rad/s), from the wheel distances (eq. 16).
+    /// Yaw rate over the grid step (rad/s): from the wheel distances (eq. 16) or the heading filter (eq. I21).
     pub yaw_rate_rad_s: Vec<f64>,
     /// Cumulative distance of the left wheel (m).
     pub s_left_m: Vec<f64>,
     /// Cumulative distance of the right wheel (m).
     pub s_right_m: Vec<f64>,
+    /// Variance of the step's yaw rate, (rad/s)^2 (eqs. I17-I21); infinite for a frozen step.
+    pub yaw_rate_var_rad2_s2: Vec<f64>,
+    /// Heading variance accumulated since the origin (`set_origin`), rad^2: the sum of the steps' yaw-rate
+    /// variances times the step length squared (as if the steps' errors were independent; frozen steps add none).
+    pub yaw_var_rad2: Vec<f64>,
 }
 
 impl OdometryOutputs {
@@ -786,6 +921,8 @@ impl OdometryOutputs {
             &mut self.yaw_rate_rad_s,
             &mut self.s_left_m,
             &mut self.s_right_m,
+            &mut self.yaw_rate_var_rad2_s2,
+            &mut self.yaw_var_rad2,
         ] {
             v.clear();
         }
@@ -832,23 +969,55 @@ pub struct OdometryDiagnostics {
     pub frozen_steps: u64,
 }
 
-/// Both wheels and dead reckoning (eq. 16) on the common output grid.
+/// Both wheels and dead reckoning (eq. 16, heading eqs. I16-I22) on the common output grid.
 #[derive(Debug, Clone)]
 pub struct OdometryPipeline {
     wheels: [WheelPipeline; 2],
     output_rate_hz: f64,
     dr: DeadReckoning,
+    heading: HeadingFilter,
+    yaw_var_rad2: f64,
     origin: (f64, f64, f64),
     bufs: [VecDeque<DistanceSample>; 2],
     j_next: Option<i64>,
     next_grid_t_s: f64, // j_next / rate
     s_grid_last_m: [Option<f64>; 2],
+    inplane_grid_last: [[f64; 4]; 2],
     diag: OdometryDiagnostics,
 }
 
 impl OdometryPipeline {
-    /// Both wheels (the same output rate) on a vehicle of track width `track_width_m`.
+    /// Both wheels (the same output rate) on a vehicle of track width `track_width_m`, heading from eq. 16 (the
+    /// yaw source `differential`).
     pub fn new(left: WheelPipeline, right: WheelPipeline, track_width_m: f64) -> Result<Self> {
+        Self::with_heading(
+            left,
+            right,
+            track_width_m,
+            HeadingSettings::new(YawSource::Differential),
+        )
+    }
+
+    /// Both wheels with the heading of `heading` (eqs. I16-I22). For the sources `auto` and `inplane`, a wheel
+    /// without in-plane settings gets the defaults (`InPlaneSettings::new`, rolling radius the wheel's); for
+    /// `differential`, the wheels' in-plane settings are removed (exactly eq. 16).
+    pub fn with_heading(
+        mut left: WheelPipeline,
+        mut right: WheelPipeline,
+        track_width_m: f64,
+        heading: HeadingSettings,
+    ) -> Result<Self> {
+        for w in [&mut left, &mut right] {
+            let s = match heading.source {
+                YawSource::Differential => None,
+                _ => Some(w.settings.inplane.clone().unwrap_or_else(|| {
+                    let mut s = InPlaneSettings::new(w.settings.axle_axis);
+                    s.rolling_radius_m = w.settings.radius_m;
+                    s
+                })),
+            };
+            w.set_inplane(s)?;
+        }
         let output_rate_hz = left.settings.output_rate_hz;
         if right.settings.output_rate_hz != output_rate_hz {
             return Err(Error::Parameter(format!(
@@ -860,13 +1029,23 @@ impl OdometryPipeline {
             wheels: [left, right],
             output_rate_hz,
             dr: DeadReckoning::new(track_width_m, 0.0, 0.0, 0.0)?,
+            heading: HeadingFilter::new(heading, track_width_m)?,
+            yaw_var_rad2: 0.0,
             origin: (0.0, 0.0, 0.0),
             bufs: [VecDeque::new(), VecDeque::new()],
             j_next: None,
             next_grid_t_s: f64::NEG_INFINITY,
             s_grid_last_m: [None, None],
+            inplane_grid_last: [[0.0; 4]; 2],
             diag: OdometryDiagnostics::default(),
         })
+    }
+
+    /// Seeds both wheels' in-plane estimators with what ``other``'s have learnt ([`WheelPipeline::seed_inplane`]).
+    pub fn seed_inplane_from(&mut self, other: &OdometryPipeline) {
+        for (mine, theirs) in self.wheels.iter_mut().zip(other.wheels.iter()) {
+            mine.seed_inplane(theirs.inplane().map(InPlaneYaw::calibration));
+        }
     }
 
     /// The wheel pipelines (0 left, 1 right).
@@ -877,6 +1056,11 @@ impl OdometryPipeline {
     /// The odometry counters (per-wheel counters: [`WheelPipeline::diagnostics`]).
     pub fn diagnostics(&self) -> &OdometryDiagnostics {
         &self.diag
+    }
+
+    /// The heading filter (yaw source, relative scale fit, counters).
+    pub fn heading(&self) -> &HeadingFilter {
+        &self.heading
     }
 
     /// Current dead-reckoned pose `(x_m, y_m, yaw_enu_rad)`.
@@ -900,20 +1084,23 @@ impl OdometryPipeline {
     }
 
     /// Anchors dead reckoning: before any output the track starts at this pose; afterwards the current pose is
-    /// replaced by it and dead reckoning continues from there.
+    /// replaced by it and dead reckoning continues from there (the accumulated heading variance restarts at 0).
     pub fn set_origin(&mut self, x_m: f64, y_m: f64, yaw_enu_rad: f64) -> Result<()> {
         self.dr.reset(x_m, y_m, yaw_enu_rad)?;
+        self.yaw_var_rad2 = 0.0;
         self.origin = (x_m, y_m, yaw_enu_rad);
         Ok(())
     }
 
-    /// Processes interleaved samples of both wheels (`wheel_index` 0 left, 1 right; `gyro_xyz` row-major) and
-    /// appends what they complete to `out`. Invalid arguments are refused before any sample is processed.
+    /// Processes interleaved samples of both wheels (`wheel_index` 0 left, 1 right; `gyro_xyz` row-major rad/s;
+    /// `accel_xyz` row-major m/s^2 with NaN rows where none, or None) and appends what they complete to `out`.
+    /// Invalid arguments are refused before any sample is processed.
     pub fn feed(
         &mut self,
         t_s: &[f64],
         wheel_index: &[u8],
         gyro_xyz: &[f64],
+        accel_xyz: Option<&[f64]>,
         out: &mut PipelineOutputs,
     ) -> Result<()> {
         if t_s.len() != wheel_index.len() || 3 * t_s.len() != gyro_xyz.len() {
@@ -924,14 +1111,21 @@ impl OdometryPipeline {
                 gyro_xyz.len()
             )));
         }
+        check_rows(t_s.len(), gyro_xyz.len(), accel_xyz.map(<[f64]>::len))?;
         if wheel_index.iter().any(|&w| w > 1) {
             return Err(Error::Parameter(
                 "wheel_index must be 0 (left) or 1 (right)".into(),
             ));
         }
-        for ((&t, &w), g) in t_s.iter().zip(wheel_index).zip(gyro_xyz.chunks_exact(3)) {
+        for (i, ((&t, &w), g)) in t_s
+            .iter()
+            .zip(wheel_index)
+            .zip(gyro_xyz.chunks_exact(3))
+            .enumerate()
+        {
             let w = w as usize;
-            if let Some(s) = self.wheels[w].step(t, [g[0], g[1], g[2]], &mut out.speeds[w]) {
+            let a = accel_row(accel_xyz, i);
+            if let Some(s) = self.wheels[w].step(t, [g[0], g[1], g[2]], a, &mut out.speeds[w]) {
                 self.bufs[w].push_back(s);
                 self.advance(&mut out.odom);
             }
@@ -975,8 +1169,9 @@ impl OdometryPipeline {
         let j_skip = (t_end * rate).floor() as i64 - (MAX_HELD_GAP_S * rate).round() as i64;
         if j_skip > j + 1 {
             for (w, b) in self.bufs.iter().enumerate() {
-                self.s_grid_last_m[w] =
-                    Some(interp(b, (j_skip - 1) as f64 / rate, |p| p.t_s, |p| p.s_m));
+                let t = (j_skip - 1) as f64 / rate;
+                self.s_grid_last_m[w] = Some(interp(b, t, |p| p.t_s, |p| p.s_m));
+                self.inplane_grid_last[w] = interp_inplane(b, t);
             }
             self.diag.frozen_steps += (j_skip - j) as u64;
             j = j_skip;
@@ -998,20 +1193,32 @@ impl OdometryPipeline {
         }
     }
 
-    /// The grid step (t_{j-1}, t_j]: wheel distances interpolated at t_j, increments into eq. 16.
+    /// The grid step (t_{j-1}, t_j]: wheel distances interpolated at t_j, increments into eq. 16; the heading
+    /// from the heading filter (eqs. I16-I22).
     fn grid_step(&mut self, j: i64, last_s: &[f64; 2], out: &mut OdometryOutputs) {
         let rate = self.output_rate_hz;
         let tj = j as f64 / rate;
         let t_prev = (j - 1) as f64 / rate;
+        let with_inplane = self.heading.settings().source != YawSource::Differential;
         let mut s_m = [0.0; 2];
         let mut ds_m = [0.0; 2];
+        let mut inplane: [Option<YawRate>; 2] = [None, None];
         let mut frozen = false;
         for w in 0..2 {
             let b = &self.bufs[w];
             let s = interp(b, tj, |p| p.t_s, |p| p.s_m); // beyond the last sample: held
             s_m[w] = s;
+            let first = self.s_grid_last_m[w].is_none();
             ds_m[w] = s - self.s_grid_last_m[w].unwrap_or(s); // the first grid point is emitted at the origin
             self.s_grid_last_m[w] = Some(s);
+            if with_inplane {
+                let q = interp_inplane(b, tj);
+                if !first {
+                    let fs = self.wheels[w].settings.sample_rate_hz;
+                    inplane[w] = inplane_rate(&q, &self.inplane_grid_last[w], fs / rate);
+                }
+                self.inplane_grid_last[w] = q;
+            }
             if tj > last_s[w] {
                 self.diag.held_outputs[w] += 1;
             }
@@ -1022,22 +1229,60 @@ impl OdometryPipeline {
                 frozen = true;
             }
         }
-        if frozen {
+        let (x, y, yaw, yaw_rate, yaw_rate_var) = if frozen {
             self.diag.frozen_steps += 1;
             ds_m = [0.0; 2];
-        }
-        let (x, y, yaw) = self.dr.update(ds_m[0], ds_m[1]); // eq. 16
+            let (x, y, yaw) = self.dr.update(0.0, 0.0);
+            (x, y, yaw, 0.0, f64::INFINITY)
+        } else {
+            let dt_s = 1.0 / rate;
+            let st = self.heading.step(dt_s, ds_m[0], ds_m[1], inplane);
+            let var = st.yaw.variance_rad2_s2;
+            self.yaw_var_rad2 += var * dt_s * dt_s;
+            if st.eq16 {
+                let (x, y, yaw) = self.dr.update(ds_m[0], ds_m[1]); // eq. 16
+                let r = (ds_m[1] - ds_m[0]) * (rate / self.dr.track_width_m());
+                (x, y, yaw, r, var)
+            } else {
+                // eq. I22: eq. 16 with the heading filter's yaw increment
+                let r = st.yaw.rate_rad_s;
+                let (x, y, yaw) = self.dr.update_heading(0.5 * (ds_m[0] + ds_m[1]), r * dt_s);
+                (x, y, yaw, r, var)
+            }
+        };
         out.t_s.push(tj);
         out.x_m.push(x);
         out.y_m.push(y);
         out.yaw_enu_rad.push(yaw);
         out.v_m_s.push((ds_m[0] + ds_m[1]) * (0.5 * rate));
-        out.yaw_rate_rad_s
-            .push((ds_m[1] - ds_m[0]) * (rate / self.dr.track_width_m()));
+        out.yaw_rate_rad_s.push(yaw_rate);
         out.s_left_m.push(s_m[0]);
         out.s_right_m.push(s_m[1]);
+        out.yaw_rate_var_rad2_s2.push(yaw_rate_var);
+        out.yaw_var_rad2.push(self.yaw_var_rad2);
         self.diag.outputs += 1;
     }
+}
+
+/// The in-plane integrals of a wheel interpolated at `t` (eq. I16).
+fn interp_inplane(b: &VecDeque<DistanceSample>, t: f64) -> [f64; 4] {
+    std::array::from_fn(|k| interp(b, t, |p| p.t_s, |p| p.inplane[k]))
+}
+
+/// Eq. I16: a wheel's in-plane yaw rate over a grid step from its integrals at the step's ends (`q` now, `q0`
+/// before) and the wheel's samples per step: the inverse-variance mean, with the white part of the variance
+/// divided by the samples averaged (at least one). None when no locked sample weighs in the step.
+fn inplane_rate(q: &[f64; 4], q0: &[f64; 4], samples_per_step: f64) -> Option<YawRate> {
+    let d: [f64; 4] = std::array::from_fn(|k| q[k] - q0[k]);
+    if d[0].is_nan() || d[0] <= 0.0 {
+        return None;
+    }
+    let var = (d[2] + d[3] / samples_per_step.max(1.0)) / d[0];
+    let rate = d[1] / d[0];
+    (rate.is_finite() && var > 0.0 && var.is_finite()).then_some(YawRate {
+        rate_rad_s: rate,
+        variance_rad2_s2: var,
+    })
 }
 
 #[cfg(test)]
@@ -1059,6 +1304,7 @@ mod tests {
             standstill_window_s: 1.0,
             standstill_threshold_rad_s: 0.05,
             bias_init_min_s: 2.0,
+            inplane: None,
         }
     }
 
@@ -1141,8 +1387,14 @@ mod tests {
         let mut k = 0;
         while i < t.len() {
             let n = sizes[k % sizes.len()].min(t.len() - i);
-            p.feed(&t[i..i + n], &w[i..i + n], &g[3 * i..3 * (i + n)], &mut out)
-                .unwrap();
+            p.feed(
+                &t[i..i + n],
+                &w[i..i + n],
+                &g[3 * i..3 * (i + n)],
+                None,
+                &mut out,
+            )
+            .unwrap();
             i += n;
             k += 1;
         }
@@ -1186,7 +1438,7 @@ mod tests {
         let (t, g) = wheel_samples(FS, &STOP_GO, 100.0, 3);
         let mut p = WheelPipeline::new(settings(AxleAxis::PlusZ, KF, FS)).unwrap();
         let mut out = SpeedOutputs::default();
-        p.feed(&t, &g, &mut out).unwrap();
+        p.feed(&t, &g, None, &mut out).unwrap();
         let d = p.diagnostics();
         assert_eq!(d.bias_reseeds, 2, "{:?}", d.bias_reseed_list);
         let [r0, r1] = [d.bias_reseed_list[0], d.bias_reseed_list[1]];
@@ -1223,7 +1475,7 @@ mod tests {
         ];
         let (t, g) = wheel_samples(FS, &short, 0.0, 4);
         let mut p = WheelPipeline::new(settings(AxleAxis::PlusZ, RLS, FS)).unwrap();
-        p.feed(&t, &g, &mut SpeedOutputs::default()).unwrap();
+        p.feed(&t, &g, None, &mut SpeedOutputs::default()).unwrap();
         assert_eq!(p.diagnostics().bias_reseeds, 1);
         assert_eq!(p.diagnostics().standstill_runs, 2);
     }
@@ -1314,7 +1566,7 @@ mod tests {
         let s = settings(AxleAxis::PlusZ, KF, 400.0);
         let mut a = WheelPipeline::new(s.clone()).unwrap();
         let mut out_a = SpeedOutputs::default();
-        a.feed(&tb, &gb, &mut out_a).unwrap();
+        a.feed(&tb, &gb, None, &mut out_a).unwrap();
         let bad = [500, 900, 1000, 1100];
         let keep: Vec<usize> = (0..t.len()).filter(|i| !bad.contains(i)).collect();
         let t2: Vec<f64> = keep.iter().map(|&i| t[i]).collect();
@@ -1324,15 +1576,17 @@ mod tests {
             .collect();
         let mut b = WheelPipeline::new(s.clone()).unwrap();
         let mut out_b = SpeedOutputs::default();
-        b.feed(&t2, &g2, &mut out_b).unwrap();
+        b.feed(&t2, &g2, None, &mut out_b).unwrap();
         assert_eq!(a.diagnostics().dropped, 4);
         assert_eq!(out_a, out_b);
-        assert!(a.feed(&[1.0], &[0.0; 2], &mut out_a).is_err());
+        assert!(a.feed(&[1.0], &[0.0; 2], None, &mut out_a).is_err());
         let mut p = odometry(KF);
         let mut out = PipelineOutputs::default();
-        let e = p.feed(&[1.0], &[2], &[0.0; 3], &mut out).unwrap_err();
+        let e = p.feed(&[1.0], &[2], &[0.0; 3], None, &mut out).unwrap_err();
         assert!(e.to_string().contains("wheel_index"), "{e}");
-        let e = p.feed(&[1.0, 2.0], &[0], &[0.0; 3], &mut out).unwrap_err();
+        let e = p
+            .feed(&[1.0, 2.0], &[0], &[0.0; 3], None, &mut out)
+            .unwrap_err();
         assert!(e.to_string().contains("length"), "{e}");
         assert!(WheelPipeline::new(WheelSettings {
             sample_rate_hz: 0.0,
@@ -1357,7 +1611,7 @@ mod tests {
         }
         let mut p = odometry(KF);
         let mut out = PipelineOutputs::default();
-        p.feed(&t2, &w, &g, &mut out).unwrap();
+        p.feed(&t2, &w, &g, None, &mut out).unwrap();
         let rows = out.odom.t_s.len();
         assert!(
             rows < 600 + (MAX_HELD_GAP_S * 100.0) as usize + 150,
@@ -1370,7 +1624,7 @@ mod tests {
         assert!(out.odom.s_left_m.last().unwrap() > &1.0);
         // absurd times are dropped, not looped over
         let before = p.wheels[0].diagnostics().dropped;
-        p.feed(&[1e300, -1e300], &[0, 0], &[0.0; 6], &mut out)
+        p.feed(&[1e300, -1e300], &[0, 0], &[0.0; 6], None, &mut out)
             .unwrap();
         assert_eq!(p.wheels[0].diagnostics().dropped, before + 2);
     }
@@ -1382,7 +1636,7 @@ mod tests {
         let mut p = odometry(KF);
         let mut out = PipelineOutputs::default();
         let w = vec![0u8; t.len()];
-        p.feed(&t, &w, &g, &mut out).unwrap();
+        p.feed(&t, &w, &g, None, &mut out).unwrap();
         assert!(out.odom.t_s.is_empty() && !out.speeds[0].t_s.is_empty());
         let held = p.bufs[0].len();
         assert!(
@@ -1401,7 +1655,7 @@ mod tests {
             gg.extend_from_slice(&g[g.len() - 3..]);
             gg.extend_from_slice(&gr[3 * k..3 * k + 3]);
         }
-        p.feed(&tt, &ww, &gg, &mut out).unwrap();
+        p.feed(&tt, &ww, &gg, None, &mut out).unwrap();
         assert!(!out.odom.t_s.is_empty() && out.odom.t_s[0] >= tr[0]);
     }
 
@@ -1419,6 +1673,315 @@ mod tests {
             .unwrap()
             .rls_forgetting_per_sample()
             .is_none());
+    }
+
+    const CAR_FS: f64 = 200.0;
+    const CAR_TRACK_M: f64 = 1.5;
+    const CAR_RADIUS_M: f64 = 0.3;
+    const CAR_FINE_S: f64 = 1e-3;
+
+    /// Speed of the synthetic car (m/s): standing 6 s, then cycles of 100 s: 2 s ramp to 8 m/s, 86 s at 8 m/s, 2 s
+    /// ramp down, 10 s standing.
+    fn car_speed(t: f64) -> f64 {
+        if t < 6.0 {
+            return 0.0;
+        }
+        let c = (t - 6.0) % 100.0;
+        8.0 * if c < 2.0 {
+            c / 2.0
+        } else if c < 88.0 {
+            1.0
+        } else {
+            (1.0 - (c - 88.0) / 2.0).max(0.0)
+        }
+    }
+
+    /// Yaw rate of the synthetic car (rad/s): a 40 s sine, scaled with the speed (no turn while standing).
+    fn car_yaw_rate(t: f64) -> f64 {
+        0.2 * (std::f64::consts::TAU * t / 40.0).sin() * car_speed(t) / 8.0
+    }
+
+    /// The truth on a fine grid (CAR_FINE_S): (yaw, x, y) integrated from t = 0.
+    fn car_truth(duration_s: f64) -> Vec<[f64; 3]> {
+        let n = (duration_s / CAR_FINE_S) as usize + 2;
+        let mut out = Vec::with_capacity(n);
+        let (mut psi, mut x, mut y) = (0.0f64, 0.0f64, 0.0f64);
+        for k in 0..n {
+            out.push([psi, x, y]);
+            let t = (k as f64 + 0.5) * CAR_FINE_S;
+            let d_psi = car_yaw_rate(t) * CAR_FINE_S;
+            let mid = psi + 0.5 * d_psi;
+            x += car_speed(t) * CAR_FINE_S * mid.cos();
+            y += car_speed(t) * CAR_FINE_S * mid.sin();
+            psi += d_psi;
+        }
+        out
+    }
+
+    /// Both rear wheels of the car with hub IMUs at CAR_FS (model of docs/inplane.md eqs. I2-I4: the yaw rate along
+    /// up in the in-plane axes, gravity and the longitudinal acceleration in the accelerometer), interleaved in
+    /// time order (left +z, right -z, 1 ms later). The right wheel's true radius is the configured one over
+    /// `1 + eps`: its distances read `1 + eps` too long. Gyro noise 0.005 rad/s, accelerometer 0.2 m/s^2, axle bias
+    /// 0.004 rad/s, in-plane biases of a few 0.01 rad/s.
+    fn car(duration_s: f64, eps: f64, seed: u64) -> (Vec<f64>, Vec<u8>, Vec<f64>, Vec<f64>) {
+        use nalgebra::Complex;
+        let mut rng = Gauss::new(seed);
+        let n = (duration_s * CAR_FS) as usize;
+        let mut rows: Vec<(f64, u8, [f64; 3], [f64; 3])> = Vec::with_capacity(2 * n);
+        for (w, (axis, t_off, radius, bias)) in [
+            (
+                AxleAxis::PlusZ,
+                0.0,
+                CAR_RADIUS_M,
+                Complex::new(0.03, -0.02),
+            ),
+            (
+                AxleAxis::MinusZ,
+                0.001,
+                CAR_RADIUS_M / (1.0 + eps),
+                Complex::new(-0.01, 0.04),
+            ),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let (i_ax, sign) = axis.index_and_sign();
+            let (i1, i2) = if sign > 0.0 {
+                ((i_ax + 1) % 3, (i_ax + 2) % 3)
+            } else {
+                ((i_ax + 2) % 3, (i_ax + 1) % 3)
+            };
+            let side = if w == 0 { -0.5 } else { 0.5 };
+            let wheel_rate =
+                |t: f64| (car_speed(t) + side * car_yaw_rate(t) * CAR_TRACK_M) / radius;
+            let mut theta = 0.7 * w as f64;
+            for k in 0..n {
+                let t = t_off + k as f64 / CAR_FS;
+                let omega = wheel_rate(t);
+                let alpha = (wheel_rate(t + 1e-3) - wheel_rate(t - 1e-3)) / 2e-3;
+                let up = Complex::from_polar(1.0, theta);
+                let gin = bias + up * car_yaw_rate(t); // eq. I2
+                let ain = Complex::new(crate::inplane::GRAVITY_M_S2, radius * alpha) * up; // eq. I3
+                let (mut g, mut a) = ([0.0; 3], [0.0; 3]);
+                g[i_ax] = sign * (omega + 0.004);
+                g[i1] = gin.re;
+                g[i2] = gin.im;
+                a[i1] = ain.re;
+                a[i2] = ain.im;
+                let g = g.map(|v| v + 0.005 * rng.normal());
+                let a = a.map(|v| v + 0.2 * rng.normal());
+                rows.push((100.0 + t, w as u8, g, a));
+                // eq. I7: up turns at -omega in the sensor frame (midpoint rate over the sample interval)
+                theta -= wheel_rate(t + 0.5 / CAR_FS) / CAR_FS;
+            }
+        }
+        rows.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let t = rows.iter().map(|r| r.0).collect();
+        let w = rows.iter().map(|r| r.1).collect();
+        let g = rows.iter().flat_map(|r| r.2).collect();
+        let a = rows.iter().flat_map(|r| r.3).collect();
+        (t, w, g, a)
+    }
+
+    fn car_pipeline(source: YawSource) -> OdometryPipeline {
+        let wheel = |axis| {
+            let mut s = settings(axis, KF, CAR_FS);
+            s.radius_m = CAR_RADIUS_M;
+            WheelPipeline::new(s).unwrap()
+        };
+        let heading = HeadingSettings::new(source);
+        OdometryPipeline::with_heading(
+            wheel(AxleAxis::PlusZ),
+            wheel(AxleAxis::MinusZ),
+            CAR_TRACK_M,
+            heading,
+        )
+        .unwrap()
+    }
+
+    /// Max heading error (rad) and max position error over distance travelled from 50 m on (DR started at the
+    /// truth's pose at the first row).
+    fn car_errors(o: &OdometryOutputs, truth: &[[f64; 3]]) -> (f64, f64) {
+        let at = |t: f64| truth[((t - 100.0) / CAR_FINE_S).round() as usize];
+        let p0 = at(o.t_s[0]);
+        let (c, s) = (p0[0].cos(), p0[0].sin());
+        let (mut yaw_err, mut pos_err, mut dist, mut last) = (0.0f64, 0.0f64, 0.0, p0);
+        for i in 0..o.len() {
+            let p = at(o.t_s[i]);
+            dist += (p[1] - last[1]).hypot(p[2] - last[2]);
+            last = p;
+            let e = crate::odometry::wrap_angle(o.yaw_enu_rad[i] + p0[0] - p[0]);
+            yaw_err = yaw_err.max(e.abs());
+            let (x, y) = (
+                p0[1] + c * o.x_m[i] - s * o.y_m[i],
+                p0[2] + s * o.x_m[i] + c * o.y_m[i],
+            );
+            if dist >= 50.0 {
+                pos_err = pos_err.max((x - p[1]).hypot(y - p[2]) / dist);
+            }
+        }
+        (yaw_err, pos_err)
+    }
+
+    #[test]
+    fn inplane_heading_removes_the_drift_of_a_relative_scale_error() {
+        let duration = 300.0;
+        let (t, w, g, a) = car(duration, 0.004, 11);
+        let truth = car_truth(duration + 1.0);
+        let mut diff = car_pipeline(YawSource::Differential);
+        let mut out_diff = PipelineOutputs::default();
+        diff.feed(&t, &w, &g, Some(&a), &mut out_diff).unwrap();
+        let mut auto = car_pipeline(YawSource::Auto);
+        let mut out_auto = PipelineOutputs::default();
+        auto.feed(&t, &w, &g, Some(&a), &mut out_auto).unwrap();
+        let mut inpl = car_pipeline(YawSource::InPlane);
+        let mut out_inpl = PipelineOutputs::default();
+        inpl.feed(&t, &w, &g, Some(&a), &mut out_inpl).unwrap();
+        let (yaw_d, pos_d) = car_errors(&out_diff.odom, &truth);
+        let (yaw_a, pos_a) = car_errors(&out_auto.odom, &truth);
+        let (yaw_i, pos_i) = car_errors(&out_inpl.odom, &truth);
+        // 0.4 % at 8 m/s on 1.5 m: 0.021 rad/s while rolling
+        assert!(
+            yaw_d > 2.0 && pos_d > 0.3,
+            "differential {yaw_d} rad, {pos_d}"
+        );
+        assert!(yaw_a < 0.03 && pos_a < 0.005, "auto {yaw_a} rad, {pos_a}");
+        assert!(
+            yaw_i < 0.03 && pos_i < 0.005,
+            "inplane {yaw_i} rad, {pos_i}"
+        );
+        let h = auto.heading();
+        assert!(
+            (h.relative_scale() - 0.004).abs() < 3e-4,
+            "{} +- {}",
+            h.relative_scale(),
+            h.relative_scale_sigma()
+        );
+        assert!(h.diagnostics().fit_steps > 20_000);
+        for p in [&auto, &inpl] {
+            for wp in p.wheels() {
+                let ip = wp.inplane().expect("in-plane running");
+                assert!(ip.locked() && ip.tilt_rad() < 0.01, "{}", ip.tilt_rad());
+                assert_eq!(wp.diagnostics().accel_samples, wp.diagnostics().samples);
+            }
+        }
+        assert!(diff.wheels().iter().all(|wp| wp.inplane().is_none()));
+        // the variance columns: finite while rolling, the accumulated heading variance growing
+        let o = &out_auto.odom;
+        assert!(o.yaw_rate_var_rad2_s2.iter().all(|&v| v > 0.0 && v < 1e-2));
+        assert!(o.yaw_var_rad2.windows(2).all(|v| v[1] >= v[0]));
+        assert!(o.yaw_var_rad2.last().unwrap() > &0.0);
+        // the speeds: in-plane active, untilted sensors: the axle scale is 1 to 1e-4
+        for k in 0..2 {
+            let (sa, sd) = (&out_auto.speeds[k], &out_diff.speeds[k]);
+            assert_eq!(sa.t_s, sd.t_s);
+            for i in 0..sa.len() {
+                assert!(
+                    (sa.speed_m_s[i] - sd.speed_m_s[i]).abs()
+                        <= 1e-4 * sd.speed_m_s[i].abs() + 1e-12
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn the_corrected_differential_carries_the_heading_when_the_accelerometer_stops() {
+        let duration = 300.0;
+        let (t, w, g, mut a) = car(duration, 0.004, 15);
+        let truth = car_truth(duration + 1.0);
+        let cut = t.partition_point(|&x| x < 100.0 + 150.0);
+        a[3 * cut..].fill(f64::NAN);
+        let mut p = car_pipeline(YawSource::Auto);
+        let mut out = PipelineOutputs::default();
+        p.feed(&t, &w, &g, Some(&a), &mut out).unwrap();
+        let (yaw_err, pos_err) = car_errors(&out.odom, &truth);
+        assert!(
+            yaw_err < 0.05 && pos_err < 0.005,
+            "{yaw_err} rad, {pos_err}"
+        );
+        let d = p.heading().diagnostics();
+        // 150 s less INPLANE_ACCEL_MAX_AGE_S and the standstills, at 100 Hz
+        assert!(d.corrected_differential_steps > 12_000, "{d:?}");
+        let o = &out.odom;
+        let late: Vec<usize> = (0..o.len()).filter(|&i| o.t_s[i] > 252.0).collect();
+        assert!(late.iter().all(|&i| o.yaw_rate_var_rad2_s2[i] > 0.0));
+    }
+
+    #[test]
+    fn without_accelerometer_the_inplane_sources_give_eq16_bit_for_bit() {
+        let (t, w, g, a) = car(60.0, 0.004, 12);
+        let nan = vec![f64::NAN; a.len()];
+        let mut reference = car_pipeline(YawSource::Differential);
+        let mut want = PipelineOutputs::default();
+        reference.feed(&t, &w, &g, None, &mut want).unwrap();
+        for source in [YawSource::Auto, YawSource::InPlane, YawSource::Differential] {
+            for accel in [None, Some(&nan[..])] {
+                let mut p = car_pipeline(source);
+                let mut got = PipelineOutputs::default();
+                p.feed(&t, &w, &g, accel, &mut got).unwrap();
+                assert_eq!(got, want, "{source} {}", accel.is_some());
+                assert!(!p.heading().inplane_seen());
+            }
+        }
+        // the source differential ignores the accelerometer
+        let mut p = car_pipeline(YawSource::Differential);
+        let mut got = PipelineOutputs::default();
+        p.feed(&t, &w, &g, Some(&a), &mut got).unwrap();
+        assert_eq!(got, want);
+        // the accelerometer from the middle on: identical until the first accelerometer sample
+        let half = t.len() / 2;
+        let mut late = nan.clone();
+        late[3 * half..].copy_from_slice(&a[3 * half..]);
+        let mut p = car_pipeline(YawSource::Auto);
+        let mut got = PipelineOutputs::default();
+        p.feed(&t, &w, &g, Some(&late), &mut got).unwrap();
+        assert!(p.heading().inplane_seen());
+        let n_same = got.odom.t_s.iter().filter(|&&x| x < t[half] - 0.02).count();
+        assert!(n_same > 2000);
+        assert_eq!(
+            got.odom.yaw_enu_rad[..n_same],
+            want.odom.yaw_enu_rad[..n_same]
+        );
+        assert_eq!(got.odom.x_m[..n_same], want.odom.x_m[..n_same]);
+        assert_ne!(got.odom.yaw_enu_rad, want.odom.yaw_enu_rad);
+    }
+
+    #[test]
+    fn inplane_heading_is_independent_of_the_chunking() {
+        let (t, w, g, mut a) = car(40.0, 0.004, 13);
+        // the accelerometer at a quarter of the gyro rate
+        for (i, row) in a.chunks_exact_mut(3).enumerate() {
+            if i % 4 != 0 {
+                row.fill(f64::NAN);
+            }
+        }
+        let mut one = car_pipeline(YawSource::Auto);
+        let mut want = PipelineOutputs::default();
+        one.feed(&t, &w, &g, Some(&a), &mut want).unwrap();
+        let mut many = car_pipeline(YawSource::Auto);
+        let mut got = PipelineOutputs::default();
+        let mut rng = Gauss::new(14);
+        let mut i = 0;
+        while i < t.len() {
+            let n = (1 + (rng.uniform() * 300.0) as usize).min(t.len() - i);
+            let r = i..i + n;
+            let r3 = 3 * i..3 * (i + n);
+            many.feed(&t[r.clone()], &w[r], &g[r3.clone()], Some(&a[r3]), &mut got)
+                .unwrap();
+            i += n;
+        }
+        assert_eq!(got, want);
+        assert!(one.heading().diagnostics().inplane_steps > 2000);
+        assert_eq!(one.heading().diagnostics(), many.heading().diagnostics());
+        assert_eq!(
+            one.heading().relative_scale(),
+            many.heading().relative_scale()
+        );
+        let mut bad = car_pipeline(YawSource::Auto);
+        let e = bad
+            .feed(&t[..2], &w[..2], &g[..6], Some(&a[..3]), &mut got)
+            .unwrap_err();
+        assert!(e.to_string().contains("accel_m_s2"), "{e}");
     }
 
     #[test]

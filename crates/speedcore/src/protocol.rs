@@ -35,6 +35,8 @@ pub const MAX_FRAME_RUN: usize = 64;
 pub const MAX_GYRO_SAMPLES: usize = 4;
 /// Samples per IMU packet, at most.
 pub const MAX_IMU_SAMPLES: usize = 2;
+/// Gyro samples per GYRO_ACCEL packet, at most (the accelerometer sample goes with the first).
+pub const MAX_GYRO_ACCEL_SAMPLES: usize = 3;
 /// Highest node id (4 bits).
 pub const MAX_NODE_ID: u8 = 15;
 /// Number of distinct node ids.
@@ -43,7 +45,7 @@ pub const NODE_COUNT: usize = 16;
 /// Standard gravity, m/s^2 (accelerometer full scales are in g).
 pub const STANDARD_GRAVITY_M_S2: f64 = 9.806_65;
 
-/// Radio packet type (`hdr` bits 5..4). Type 3 is reserved and never constructed.
+/// Radio packet type (`hdr` bits 5..4). All four codes are defined (GYRO_ACCEL, code 3, since firmware 2).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum PacketType {
     /// n x (gx, gy, gz), n = 1..4.
@@ -52,25 +54,38 @@ pub enum PacketType {
     Imu = 1,
     /// Node status (battery, resets, ...).
     Status = 2,
+    /// (gx, gy, gz, ax, ay, az) of sample 0, then (n - 1) x (gx, gy, gz), n = 1..3: the accelerometer on the
+    /// first sample only (the LSM6DS33 FIFO with the accelerometer decimated by 3).
+    GyroAccel = 3,
 }
 
 impl PacketType {
-    /// The type of a 2-bit code; `None` for the reserved code 3.
+    /// The type of a 2-bit code (`None` only for codes above 3).
     pub fn from_code(code: u8) -> Option<Self> {
         match code {
             0 => Some(PacketType::Gyro),
             1 => Some(PacketType::Imu),
             2 => Some(PacketType::Status),
+            3 => Some(PacketType::GyroAccel),
             _ => None,
         }
     }
 
-    /// Bytes per sample in the payload (0 for status).
+    /// Bytes per sample in the payload (0 for status); GYRO_ACCEL: per gyro sample, see [`Self::extra_len`].
     pub const fn sample_len(self) -> usize {
         match self {
-            PacketType::Gyro => 6,
+            PacketType::Gyro | PacketType::GyroAccel => 6,
             PacketType::Imu => 12,
             PacketType::Status => 0,
+        }
+    }
+
+    /// Payload bytes besides the samples: the one accelerometer sample of a GYRO_ACCEL packet (after the first
+    /// gyro sample), 0 for the other types.
+    pub const fn extra_len(self) -> usize {
+        match self {
+            PacketType::GyroAccel => 6,
+            _ => 0,
         }
     }
 
@@ -79,7 +94,17 @@ impl PacketType {
         match self {
             PacketType::Gyro => MAX_GYRO_SAMPLES,
             PacketType::Imu => MAX_IMU_SAMPLES,
+            PacketType::GyroAccel => MAX_GYRO_ACCEL_SAMPLES,
             PacketType::Status => 0,
+        }
+    }
+
+    /// Whether sample `i` of a packet of this type carries an accelerometer sample.
+    pub const fn has_accel(self, i: usize) -> bool {
+        match self {
+            PacketType::Imu => true,
+            PacketType::GyroAccel => i == 0,
+            _ => false,
         }
     }
 
@@ -88,11 +113,21 @@ impl PacketType {
         match self {
             PacketType::Status => (len == RADIO_HEADER_LEN + NODE_STATUS_PAYLOAD_LEN).then_some(0),
             _ => {
-                let payload = len.checked_sub(RADIO_HEADER_LEN)?;
+                let payload = len
+                    .checked_sub(RADIO_HEADER_LEN)?
+                    .checked_sub(self.extra_len())?;
                 let per = self.sample_len();
                 let n = payload / per;
                 (payload % per == 0 && (1..=self.max_samples()).contains(&n)).then_some(n)
             }
+        }
+    }
+
+    /// Total packet length for `n` samples (not checked against [`Self::max_samples`]).
+    pub const fn packet_len(self, n: usize) -> usize {
+        match self {
+            PacketType::Status => RADIO_HEADER_LEN + NODE_STATUS_PAYLOAD_LEN,
+            _ => RADIO_HEADER_LEN + self.extra_len() + n * self.sample_len(),
         }
     }
 }
@@ -206,7 +241,7 @@ impl Cfg {
 pub struct RadioHeader {
     /// Protocol version (`hdr` bits 7..6).
     pub version: u8,
-    /// Packet type code (`hdr` bits 5..4), 3 = reserved.
+    /// Packet type code (`hdr` bits 5..4): [`PacketType`].
     pub ptype: u8,
     /// Node id (`hdr` bits 3..0): 0 = left, 1 = right.
     pub node: u8,
@@ -441,7 +476,23 @@ mod tests {
         assert_eq!(PacketType::Imu.samples_in(26), None);
         assert_eq!(PacketType::Status.samples_in(19), Some(0));
         assert_eq!(PacketType::Status.samples_in(20), None);
-        assert_eq!(PacketType::from_code(3), None);
+        assert_eq!(PacketType::from_code(3), Some(PacketType::GyroAccel));
+        assert_eq!(PacketType::from_code(4), None);
+        // GYRO_ACCEL: 8 + 6 (accelerometer) + 6 n
+        assert_eq!(PacketType::GyroAccel.samples_in(20), Some(1));
+        assert_eq!(PacketType::GyroAccel.samples_in(26), Some(2));
+        assert_eq!(PacketType::GyroAccel.samples_in(32), Some(3));
+        for bad in [8, 13, 14, 15, 21, 31, 38] {
+            assert_eq!(PacketType::GyroAccel.samples_in(bad), None, "{bad}");
+        }
+        for ptype in [PacketType::Gyro, PacketType::Imu, PacketType::GyroAccel] {
+            for n in 1..=ptype.max_samples() {
+                assert_eq!(ptype.samples_in(ptype.packet_len(n)), Some(n));
+                assert!(ptype.packet_len(n) <= MAX_RADIO_PACKET_LEN);
+            }
+        }
+        assert!(PacketType::GyroAccel.has_accel(0) && !PacketType::GyroAccel.has_accel(1));
+        assert!(PacketType::Imu.has_accel(1) && !PacketType::Gyro.has_accel(0));
         assert_eq!(MAX_RAW_FRAME_LEN, 39);
         assert_eq!(MAX_ENCODED_FRAME_LEN, 41);
     }

@@ -5,8 +5,10 @@
 //! 2. maps each wheel node's clock onto host time ([`MonotonicMapper`] per node, fed one (arrival, newest sample)
 //!    pair per node per chunk; nodes that are neither the left nor the right wheel are counted, not mapped),
 //! 3. books the decoder's events: radio gaps with host start/end times, node resets, node and receiver status,
-//! 4. feeds the samples of both wheels, in stream order, to the [`OdometryPipeline`] (speeds per wheel and dead
-//!    reckoning, eq. 16) and hands back what they complete, with the gap events of the chunk.
+//! 4. feeds the samples of both wheels, in stream order and with their accelerometer rows (NaN for GYRO packets),
+//!    to the [`OdometryPipeline`] (speeds per wheel and dead reckoning, eq. 16; heading from the in-plane yaw
+//!    rates per its yaw source, docs/inplane.md) and hands back what they complete, with the gap events of the
+//!    chunk.
 //!
 //! The pipeline's outputs do not depend on how its input is chunked, so the outputs are a pure function of the
 //! byte stream and the arrival times, whatever the split into reads (replay reproduces them bit for bit).
@@ -221,6 +223,7 @@ pub struct WheelStream {
     feed_t: Vec<f64>,
     feed_w: Vec<u8>,
     feed_g: Vec<f64>,
+    feed_a: Vec<f64>,
 }
 
 impl WheelStream {
@@ -274,6 +277,7 @@ impl WheelStream {
             feed_t: Vec::new(),
             feed_w: Vec::new(),
             feed_g: Vec::new(),
+            feed_a: Vec::new(),
         })
     }
 
@@ -366,25 +370,29 @@ impl WheelStream {
         if known == 0 {
             return Ok(());
         }
-        // feed the pipeline with both wheels' samples in stream order
-        let (t, w, g): (&[f64], &[u8], &[f64]) = if known == n {
+        // feed the pipeline with both wheels' samples in stream order, accelerometer included (NaN rows from GYRO
+        // packets)
+        let (t, w, g, a): (&[f64], &[u8], &[f64], &[f64]) = if known == n {
             (
                 &self.t_s,
                 &self.wheel_index,
                 self.samples.gyro_rad_s.as_flattened(),
+                self.samples.accel_m_s2.as_flattened(),
             )
         } else {
             self.feed_t.clear();
             self.feed_w.clear();
             self.feed_g.clear();
+            self.feed_a.clear();
             for i in (0..n).filter(|&i| self.wheel_index[i] != NO_WHEEL) {
                 self.feed_t.push(self.t_s[i]);
                 self.feed_w.push(self.wheel_index[i]);
                 self.feed_g.extend_from_slice(&self.samples.gyro_rad_s[i]);
+                self.feed_a.extend_from_slice(&self.samples.accel_m_s2[i]);
             }
-            (&self.feed_t, &self.feed_w, &self.feed_g)
+            (&self.feed_t, &self.feed_w, &self.feed_g, &self.feed_a)
         };
-        pipeline.feed(t, w, g, &mut self.held)?;
+        pipeline.feed(t, w, g, Some(a), &mut self.held)?;
         self.held_samples += known;
         let crossed = self.advance_edges(&chunk_newest);
         if self.release(crossed) {
@@ -640,6 +648,7 @@ impl WheelStream {
 mod tests {
     use super::*;
     use crate::encoder::FrameEncoder;
+    use crate::heading::{HeadingSettings, YawSource};
     use crate::noise::test_rng::Gauss;
     use crate::noise::GyroNoise;
     use crate::odometry::AxleAxis;
@@ -649,6 +658,10 @@ mod tests {
     const HOST0: f64 = 1.75e9;
 
     fn pipeline() -> OdometryPipeline {
+        pipeline_with(YawSource::Differential)
+    }
+
+    fn pipeline_with(source: YawSource) -> OdometryPipeline {
         let wheel = |axis| {
             WheelPipeline::new(WheelSettings {
                 axle_axis: axis,
@@ -660,10 +673,56 @@ mod tests {
                 standstill_window_s: 1.0,
                 standstill_threshold_rad_s: 0.05,
                 bias_init_min_s: 1.0,
+                inplane: None,
             })
             .unwrap()
         };
-        OdometryPipeline::new(wheel(AxleAxis::PlusZ), wheel(AxleAxis::MinusZ), 1.2).unwrap()
+        OdometryPipeline::with_heading(
+            wheel(AxleAxis::PlusZ),
+            wheel(AxleAxis::MinusZ),
+            1.2,
+            HeadingSettings::new(source),
+        )
+        .unwrap()
+    }
+
+    /// IMU packets (2 samples with the accelerometer, 1660 Hz) of nodes 0 and 1: the wheel rolls from 1.5 s on,
+    /// gravity turning in the in-plane axes; arrival 2 ms after the last sample.
+    fn imu_frames(seconds: f64, seed: u64) -> Vec<(f64, Vec<u8>)> {
+        let mut rng = Gauss::new(seed);
+        let mut out = Vec::new();
+        for node in [0u8, 1] {
+            let mut enc = FrameEncoder::new(node, 2000, 16, ODR as u32).unwrap();
+            let t0_us = 2_000_000.0 + 7_000_000.0 * f64::from(node);
+            let mut phase = 0.0f64;
+            for k in 0..(seconds * ODR / 2.0) as usize {
+                let t_first = 2.0 * k as f64 / ODR;
+                let (mut gyro, mut accel) = (Vec::new(), Vec::new());
+                for i in 0..2 {
+                    let t = t_first + i as f64 / ODR;
+                    let w = if t > 1.5 {
+                        3.0 * (t - 1.5).min(2.0)
+                    } else {
+                        0.0
+                    };
+                    phase -= w / ODR;
+                    gyro.push([0.004 * rng.normal(), 0.004 * rng.normal(), w + 0.01]);
+                    accel.push([9.8 * phase.cos(), 9.8 * phase.sin(), 0.1 * rng.normal()]);
+                }
+                let t_last = t_first + 1.0 / ODR;
+                let frame = enc
+                    .encode(
+                        (t0_us + t_first * 1e6) as u32,
+                        (t_last * 1e6) as u32,
+                        &gyro,
+                        Some(&accel),
+                    )
+                    .unwrap();
+                out.push((HOST0 + t_last + 2e-3, frame.as_bytes().to_vec()));
+            }
+        }
+        out.sort_by(|a, b| a.0.total_cmp(&b.0));
+        out
     }
 
     /// (arrival host time, frame bytes) of `nodes` at 1660 Hz, 4 samples per packet, node clocks with offsets
@@ -778,6 +837,36 @@ mod tests {
 
     fn stream() -> WheelStream {
         WheelStream::new(StreamSettings::new(0, 1, 100.0)).unwrap()
+    }
+
+    #[test]
+    fn the_accelerometer_reaches_the_pipeline_and_gyro_packets_leave_it_unused() {
+        let all = |s: &mut WheelStream, p: &mut OdometryPipeline, f: &[(f64, Vec<u8>)]| {
+            let mut out = StreamOutputs::default();
+            let mut got = Vec::new();
+            for (t, data) in reads(f, 1e-3) {
+                s.feed(t, &data, p, &mut out).unwrap();
+                got.push(out.clone());
+            }
+            got
+        };
+        // IMU packets: every sample carries the accelerometer, the in-plane estimators lock
+        let f = imu_frames(4.0, 8);
+        let mut p = pipeline_with(YawSource::Auto);
+        all(&mut stream(), &mut p, &f);
+        for wp in p.wheels() {
+            let d = wp.diagnostics();
+            assert!(d.samples > 6000 && d.accel_samples == d.samples, "{d:?}");
+            assert!(wp.inplane().is_some_and(|e| e.locked()));
+        }
+        assert!(p.heading().inplane_seen());
+        // GYRO packets: NaN accelerometer rows, the outputs of eq. 16
+        let f = frames(4.0, &[0, 1], &[], 9);
+        let mut p = pipeline_with(YawSource::Auto);
+        let got = all(&mut stream(), &mut p, &f);
+        let want = all(&mut stream(), &mut pipeline(), &f);
+        assert_eq!(got, want);
+        assert!(p.wheels().iter().all(|wp| wp.inplane().is_none()));
     }
 
     #[test]

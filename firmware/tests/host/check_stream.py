@@ -53,10 +53,12 @@ def parse_inputs(path: str) -> Expected:
             if p[0] == "radio":
                 rx_t, ptype, node, seq, t_us, cfg, n = (int(v) for v in p[1:8])
                 vals = [int(v) for v in p[8:]]
-                width = 6 if ptype == 1 else 3
-                assert len(vals) == width * n, line
-                for i in range(n):
-                    s = vals[i * width : (i + 1) * width]
+                # GYRO: 3 values a sample; IMU: 6; GYRO_ACCEL: 6 for the first sample (with its accelerometer), 3 after
+                widths = [3] * n if ptype == 0 else [6] * n if ptype == 1 else [6] + [3] * (n - 1)
+                assert len(vals) == sum(widths), line
+                starts = [sum(widths[:i]) for i in range(n)]
+                for i, (start, width) in enumerate(zip(starts, widths)):
+                    s = vals[start : start + width]
                     exp.node.append(node)
                     exp.seq.append(seq)
                     exp.t_first_us.append(t_us)
@@ -172,7 +174,7 @@ def main() -> int:
         check(bool(np.all(np.abs(gyro - want_gyro) <= 1e-12 * np.abs(want_gyro) + 1e-15)), "gyro values differ")
         has_accel = np.array([a is not None for a in exp.accel_counts])
         accel = got["accel_m_s2"]
-        check(bool(np.all(np.isnan(accel[~has_accel]))), "accel not NaN for GYRO packets")
+        check(bool(np.all(np.isnan(accel[~has_accel]))), "accel not NaN on the samples without one")
         acc_counts = np.array([a for a in exp.accel_counts if a is not None], dtype=np.float64)
         acc_scale = np.array([ACCEL_MG_PER_LSB[c] for c, a in zip(exp.accel_fs, exp.accel_counts) if a is not None])
         acc_scale = acc_scale * 1e-3 * G_M_S2

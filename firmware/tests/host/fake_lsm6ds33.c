@@ -52,6 +52,7 @@ static void lsm6_update_mode(fake_lsm6_t *f)
     uint8_t odr_g = f->regs[LSM6_CTRL2_G] >> 4;
     uint8_t dec_g = (f->regs[LSM6_FIFO_CTRL3] >> 3) & 0x07u;
     uint8_t dec_xl = f->regs[LSM6_FIFO_CTRL3] & 0x07u;
+    static const uint8_t dec_factor[8] = {0, 1, 2, 3, 4, 8, 16, 32};
     uint8_t run = mode == LSM6_FIFO_MODE_CONTINUOUS && odr_g != 0 && lsm6_odr_hz[odr_g] > 0 && dec_g == 1;
     if (mode == LSM6_FIFO_MODE_BYPASS) {
         f->count = 0;
@@ -63,11 +64,12 @@ static void lsm6_update_mode(fake_lsm6_t *f)
         if (odr_fifo != odr_g) {
             f->config_errors++;
         }
-        if (dec_xl == 1 && (f->regs[LSM6_CTRL1_XL] >> 4) != odr_g) {
-            f->config_errors++; /* accelerometer must run at the same rate to share the pattern */
+        if (dec_xl != 0 && (f->regs[LSM6_CTRL1_XL] >> 4) != odr_g) {
+            f->config_errors++; /* the accelerometer must run at the FIFO rate (decimated in the FIFO) */
         }
         f->running = 1;
-        f->wps = dec_xl == 1 ? 6u : 3u;
+        f->dec_xl = dec_factor[dec_xl];
+        f->pat_words = (uint8_t)(3u + 3u * f->dec_xl);
         f->sample_k = 0;
         f->period_ns = 1e9 / (lsm6_odr_hz[odr_g] * (1.0 + f->odr_error));
         f->first_sample_ns = (double)fake_now_ns + f->period_ns;
@@ -82,13 +84,17 @@ static void lsm6_tick(void *ctx, uint64_t now_ns)
     fake_lsm6_t *f = (fake_lsm6_t *)ctx;
     while (f->running && f->next_sample_ns <= (double)now_ns) {
         unsigned w;
-        if (f->count + f->wps > FAKE_LSM6_FIFO_WORDS) {
-            /* continuous mode: the oldest set is overwritten */
-            f->head = (uint16_t)((f->head + f->wps) % FAKE_LSM6_FIFO_WORDS);
-            f->count = (uint16_t)(f->count - f->wps);
+        unsigned nw = f->dec_xl && f->sample_k % f->dec_xl == 0 ? 6u : 3u; /* gyro, then accel if stored */
+        while (f->count + nw > FAKE_LSM6_FIFO_WORDS) {
+            /* continuous mode: the oldest data set (3 words) is overwritten and the pattern counter moves on with
+             * it; with the accelerometer in the pattern that leaves the head inside a pattern */
+            unsigned d = f->count < 3u ? f->count : 3u;
+            f->head = (uint16_t)((f->head + d) % FAKE_LSM6_FIFO_WORDS);
+            f->count = (uint16_t)(f->count - d);
+            f->pattern = (uint16_t)((f->pattern + d) % f->pat_words);
             f->over_run = 1;
         }
-        for (w = 0; w < f->wps; w++) {
+        for (w = 0; w < nw; w++) {
             f->fifo[(f->head + f->count) % FAKE_LSM6_FIFO_WORDS] = (uint16_t)fake_imu_value(f->sample_k, w);
             f->count++;
         }
@@ -123,7 +129,7 @@ static void pop_word(fake_lsm6_t *f)
     f->head = (uint16_t)((f->head + 1u) % FAKE_LSM6_FIFO_WORDS);
     f->count--;
     f->over_run = 0;
-    f->pattern = (uint16_t)((f->pattern + 1u) % (f->wps ? f->wps : 3u));
+    f->pattern = (uint16_t)((f->pattern + 1u) % (f->pat_words ? f->pat_words : 3u));
     f->words_read++;
 }
 

@@ -5,11 +5,12 @@
  *
  * Usage: gen_stream SEED NPACKETS OUT.bin OUT.txt
  *
- * Three nodes (0: LSM6DS33 1660 Hz with IMU packets now and then, 1: L3GD20H 800 Hz, 15: 416 Hz), GYRO packets of
- * 1..4 samples, IMU of 1..2, STATUS now and then, RECEIVER_STATUS about once a second, random sequence gaps
+ * Three nodes (0: LSM6DS33 1660 Hz with IMU and GYRO_ACCEL packets now and then, 1: L3GD20H 800 Hz, 15: 416 Hz
+ * with GYRO_ACCEL packets mostly), GYRO packets of 1..4 samples, IMU of 1..2, GYRO_ACCEL of 1..3, STATUS now and then, RECEIVER_STATUS about once a second, random sequence gaps
  * (lost packets), monotonic receiver times, node and receiver clocks that wrap at 2^32 us, a sequence number that wraps at 2^16, extreme
  * sample values and every full-scale code. Text lines, in stream order:
- *   radio RX_T_US TYPE NODE SEQ T_US CFG N v1 v2 ...     (3N values for GYRO, 6N for IMU)
+ *   radio RX_T_US TYPE NODE SEQ T_US CFG N v1 v2 ...     (3N values for GYRO, 6N for IMU, 3N + 3 for GYRO_ACCEL:
+ *                                                         gx0 gy0 gz0 ax0 ay0 az0 gx1 ...)
  *   status RX_T_US NODE SEQ T_US CFG battery reset_count reset_cause sensor_id tx_failures fifo_overflows fw
  *   rxstatus uptime_ms packets_rx rx_overflows serial_drops bad_packets fw_version channel
  *   lost NODE COUNT                                      (packets skipped before the next one of NODE)
@@ -51,6 +52,7 @@ typedef struct {
     double odr_hz;
     uint8_t l3g; /* L3GD20H: gyro fs 1, 2, 4 only; no accelerometer */
     uint8_t imu; /* sends IMU packets sometimes */
+    uint8_t ga;  /* percentage of data packets that are GYRO_ACCEL */
     uint16_t seq;
     double t_true_us; /* true time of the next sample */
     uint32_t clock_offset;
@@ -62,9 +64,9 @@ int main(int argc, char **argv)
 {
     FILE *fb, *ft;
     gen_node_t nodes[3] = {
-        {0, ODR_1660, 1660.0, 0, 1, 100, 0, 0xFFFFFFFFu - 2000000u, 7, 0, 0},
-        {1, ODR_800, 800.0, 1, 0, 65000, 0, 12345u, 3, 0, 0},
-        {15, ODR_416, 416.0, 0, 1, 0, 0, 0x80000000u, 0, 0, 0},
+        {0, ODR_1660, 1660.0, 0, 1, 30, 100, 0, 0xFFFFFFFFu - 2000000u, 7, 0, 0},
+        {1, ODR_800, 800.0, 1, 0, 0, 65000, 0, 12345u, 3, 0, 0},
+        {15, ODR_416, 416.0, 0, 1, 80, 0, 0, 0x80000000u, 0, 0, 0},
     };
     uint32_t rx_offset = 0xFFFFFFFFu - 500000u;
     double next_rx_status_us = 1000000.0;
@@ -125,15 +127,21 @@ int main(int argc, char **argv)
         } else {
             static const uint8_t l3g_fs[3] = {GYRO_FS_245, GYRO_FS_500, GYRO_FS_2000};
             uint8_t imu = nd->imu && kind < 15;
+            uint8_t ga = !imu && below(100) < nd->ga;
             uint8_t fs = nd->l3g ? l3g_fs[below(3)] : (uint8_t)below(5);
             unsigned width = imu ? 6u : 3u;
+            unsigned ptype = imu ? PKT_IMU : (ga ? PKT_GYRO_ACCEL : PKT_GYRO);
             h.cfg = proto_cfg(fs, nd->l3g ? 0 : (uint8_t)below(4), nd->odr_code);
-            n = imu ? 1u + below(2) : (below(4) == 0 ? 1u + below(4) : 4u);
+            n = imu ? 1u + below(2) : ga ? (below(4) == 0 ? 1u + below(3) : 3u) : (below(4) == 0 ? 1u + below(4) : 4u);
             for (i = 0; i < n; i++) {
-                for (w = 0; w < width; w++) s[i][w] = sample_value();
+                for (w = 0; w < 6; w++) s[i][w] = sample_value();
             }
             if (imu) {
                 len = proto_pack_imu(pkt, &h, (const int16_t(*)[6])s, (uint8_t)n);
+            } else if (ga) {
+                int16_t g[3][3];
+                for (i = 0; i < n; i++) memcpy(g[i], s[i], sizeof g[i]);
+                len = proto_pack_gyro_accel(pkt, &h, (const int16_t(*)[3])g, &s[0][3], (uint8_t)n);
             } else {
                 int16_t g[4][3];
                 for (i = 0; i < n; i++) memcpy(g[i], s[i], sizeof g[i]);
@@ -144,10 +152,10 @@ int main(int argc, char **argv)
             if (arrival_us < last_arrival_us + 40.0) arrival_us = last_arrival_us + 40.0 + below(100);
             last_arrival_us = arrival_us;
             rx_t_us = rx_offset + (uint32_t)(uint64_t)arrival_us;
-            fprintf(ft, "radio %u %u %u %u %u %u %u", rx_t_us, imu ? PKT_IMU : PKT_GYRO, h.node, h.seq, h.t_us, h.cfg,
-                    n);
+            fprintf(ft, "radio %u %u %u %u %u %u %u", rx_t_us, ptype, h.node, h.seq, h.t_us, h.cfg, n);
             for (i = 0; i < n; i++) {
-                for (w = 0; w < width; w++) fprintf(ft, " %d", s[i][w]);
+                unsigned wn = ga && i == 0 ? 6u : width;
+                for (w = 0; w < wn; w++) fprintf(ft, " %d", s[i][w]);
             }
             fprintf(ft, "\n");
             nd->t_true_us += n * 1e6 / nd->odr_hz;

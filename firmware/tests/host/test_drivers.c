@@ -68,7 +68,8 @@ static void test_lsm6ds33(void)
     CHECK_EQ(f.regs[LSM6_FIFO_CTRL1], 12);         /* watermark: one packet */
     CHECK_EQ(imu.cfg, proto_cfg(GYRO_FS_2000, ACCEL_FS_16G, ODR_1660));
     CHECK_EQ(imu.odr_hz, 1660);
-    CHECK_EQ(imu.words_per_set, 3);
+    CHECK_EQ(imu.pattern_words, 3);
+    CHECK_EQ(imu.pattern_sets, 1);
     CHECK(f.running);
     CHECK_EQ(f.config_errors, 0);
 
@@ -114,7 +115,7 @@ static void test_lsm6ds33(void)
     CHECK_EQ(f.regs[LSM6_FIFO_CTRL3], 0x09);
     CHECK_EQ(f.regs[LSM6_FIFO_CTRL1], 12);
     CHECK_EQ(imu.cfg, proto_cfg(GYRO_FS_500, ACCEL_FS_8G, ODR_416));
-    CHECK_EQ(imu.words_per_set, 6);
+    CHECK_EQ(imu.pattern_words, 6);
     run_for_ms(20);
     CHECK_EQ(imu_fifo_status(&imu, &st), 0);
     CHECK(st.sets >= 8);
@@ -125,6 +126,80 @@ static void test_lsm6ds33(void)
     CHECK_EQ(imu_fifo_read(&imu, buf, 3), 1); /* 36 bytes do not fit a packet */
     CHECK_EQ(f.config_errors, 0);
 
+    /* The accelerometer on every third sample (GYRO_ACCEL): both sensors at 1.66 kHz, the accelerometer decimated
+     * by 3 in the FIFO; patterns of 12 words (g0 a0 g1 g2), one per packet. */
+    CHECK_EQ(imu_configure(&imu, 2000, 1660, IMU_ACCEL_DEC3, 16), 0);
+    CHECK_EQ(f.regs[LSM6_CTRL2_G], 0x8C);
+    CHECK_EQ(f.regs[LSM6_CTRL1_XL], 0x84); /* 1.66 kHz, FS_XL = 01 (16 g) */
+    CHECK_EQ(f.regs[LSM6_FIFO_CTRL3], 0x0B); /* DEC_FIFO_GYRO 001, DEC_FIFO_XL 011 */
+    CHECK_EQ(f.regs[LSM6_FIFO_CTRL1], 12);
+    CHECK_EQ(f.regs[LSM6_FIFO_CTRL5], (8 << 3) | 6);
+    CHECK_EQ(imu.cfg, proto_cfg(GYRO_FS_2000, ACCEL_FS_16G, ODR_1660));
+    CHECK_EQ(imu.pattern_words, 12);
+    CHECK_EQ(imu.pattern_sets, 3);
+    CHECK_EQ(imu.accel, IMU_ACCEL_DEC3);
+    CHECK_EQ(f.pat_words, 12);
+    /* the level in gyro samples, partial patterns included: 1 sample = 6 words, 2 = 9, 3 = 12, 4 = 18 */
+    {
+        unsigned want;
+        for (want = 1; want <= 7; want++) {
+            while (f.sample_k < want) hal_delay_us(20);
+            CHECK_EQ(imu_fifo_status(&imu, &st), 0);
+            CHECK_EQ(st.sets, want);
+            CHECK_EQ(f.count, (want / 3) * 12 + (want % 3 ? 3 + 3 * (want % 3) : 0));
+        }
+    }
+    CHECK_EQ(imu_fifo_read(&imu, buf, 2), 1); /* not a whole pattern */
+    CHECK_EQ(imu_fifo_read(&imu, buf, 6), 1); /* 48 bytes */
+    for (k = 0; k < 2; k++) {
+        CHECK_EQ(imu_fifo_read(&imu, buf, 3), 0);
+        words_from_bytes(buf, w, 12);
+        CHECK_EQ(fake_imu_sample_of(w, 6), 3 * k); /* gyro and accelerometer of sample 3k */
+        CHECK_EQ(fake_imu_sample_of(w + 6, 3), 3 * k + 1);
+        CHECK_EQ(fake_imu_sample_of(w + 9, 3), 3 * k + 2);
+    }
+    CHECK_EQ(f.pattern, 0);
+    /* A broken pattern (words lost in the middle): skipped up to the next pattern, which starts with an
+     * accelerometer sample again. */
+    run_for_ms(5);
+    fake_lsm6_drop_words(&f, 7); /* into g1 of sample 7 */
+    CHECK_EQ(f.pattern, 7);
+    CHECK_EQ(imu_fifo_status(&imu, &st), 0);
+    CHECK_EQ(st.overrun, 1);
+    CHECK_EQ(f.pattern, 0);
+    CHECK_EQ(imu_fifo_read(&imu, buf, 3), 0);
+    words_from_bytes(buf, w, 12);
+    CHECK_EQ(fake_imu_sample_of(w, 6), 9);
+    CHECK_EQ(fake_imu_sample_of(w + 9, 3), 11);
+    /* Overrun: the newest data sets stay, the pattern is found again. */
+    run_for_ms(1500);
+    CHECK_EQ(imu_fifo_status(&imu, &st), 0);
+    CHECK_EQ(st.overrun, 1);
+    CHECK_EQ(imu.verify, 1);
+    CHECK(st.sets >= 4080 / 12 * 3 && st.sets <= 4096 / 12 * 3 + 2);
+    /* a sample arrives between the status and the data read: its data set overwrites the oldest, the burst starts
+     * inside a pattern, and the read says so */
+    {
+        unsigned i;
+        for (i = 0; i < 1000 && (!f.over_run || f.pattern % 12 == 0); i++) hal_delay_us(20);
+        CHECK(f.over_run && f.pattern % 12 != 0);
+    }
+    CHECK_EQ(imu_fifo_read(&imu, buf, 3), 2);
+    for (k = 0; k < 5; k++) { /* the next status read realigns; a read with no sample in between is good */
+        uint32_t k0;
+        CHECK_EQ(imu_fifo_status(&imu, &st), 0);
+        k0 = f.sample_k;
+        if (imu_fifo_read(&imu, buf, 3) == 0) break;
+        CHECK(f.sample_k != k0);
+    }
+    CHECK(k < 5);
+    words_from_bytes(buf, w, 12);
+    k = fake_imu_sample_of(w, 6);
+    CHECK(k > 1000 && k % 3 == 0);
+    CHECK_EQ(fake_imu_sample_of(w + 6, 3), k + 1);
+    CHECK_EQ(fake_imu_sample_of(w + 9, 3), k + 2);
+    CHECK_EQ(f.config_errors, 0);
+
     /* Other ranges and rates map to the nearest the chip has. */
     CHECK_EQ(imu_configure(&imu, 125, 104, 0, 2), 0);
     CHECK_EQ(f.regs[LSM6_CTRL2_G], 0x42);
@@ -132,7 +207,7 @@ static void test_lsm6ds33(void)
     CHECK_EQ(imu_configure(&imu, 1000, 900, 0, 4), 0);
     CHECK_EQ(f.regs[LSM6_CTRL2_G], 0x78);
     CHECK_EQ(imu.odr_hz, 833);
-    printf("  lsm6ds33: config, burst FIFO read, realignment, overrun, accel sets ok\n");
+    printf("  lsm6ds33: config, burst FIFO read, realignment, overrun, accel sets, accel decimated by 3 ok\n");
 }
 
 static void test_l3gd20h(void)
@@ -357,7 +432,7 @@ static void node_params(node_params_t *p, uint8_t id, uint8_t accel)
     memset(p, 0, sizeof *p);
     p->node_id = id;
     p->gyro_fs_dps = 2000;
-    p->odr_hz = accel ? 416 : 1660; /* with the accelerometer, IMU packets of 2 samples: a lower rate */
+    p->odr_hz = accel == IMU_ACCEL_EVERY ? 416 : 1660; /* IMU packets of 2 samples: a lower rate */
     p->accel = accel;
     p->accel_fs_g = 16;
     p->reset_count = (uint16_t)(10 + id);
@@ -399,7 +474,7 @@ typedef struct {
     const outage_t *outages;
     unsigned n_outages;
     int expect_serial_drops;
-    uint8_t accel_left; /* left node: gyro + accelerometer at 416 Hz (IMU packets) */
+    uint8_t accel_left; /* left node: IMU_ACCEL_OFF (GYRO), _EVERY (IMU packets, 416 Hz), _DEC3 (GYRO_ACCEL) */
 } scenario_t;
 
 static uint8_t stream[4u << 20];
@@ -423,7 +498,7 @@ static void run_system(const scenario_t *sc)
     unsigned jumps[2] = {0, 0}, lost_since_gyro[2] = {0, 0};
     double steady_err[2][8000];
     unsigned steady_n[2] = {0, 0};
-    unsigned rx_status = 0;
+    unsigned rx_status = 0, accel_pkts = 0;
     uint32_t last_uptime = 0;
     uint16_t last_serial_drops = 0;
     long rx_lat_max = 0;
@@ -516,17 +591,27 @@ static void run_system(const scenario_t *sc)
                 unsigned s;
                 double true_ns, e;
                 uint32_t true_us;
-                uint8_t imu_pkt = node == 0 && sc->accel_left;
-                unsigned batch = imu_pkt ? 2u : 4u, wps = imu_pkt ? 6u : 3u;
+                uint8_t mode = node == 0 ? sc->accel_left : IMU_ACCEL_OFF;
+                uint8_t imu_pkt = mode == IMU_ACCEL_EVERY, ga_pkt = mode == IMU_ACCEL_DEC3;
+                unsigned batch = imu_pkt ? 2u : (ga_pkt ? 3u : 4u), wps = imu_pkt ? 6u : 3u;
                 double dt_nom_us = node == 1 ? 1e6 / 800.0 : (imu_pkt ? 1e6 / 416.0 : 1e6 / 1660.0);
-                CHECK_EQ(type, imu_pkt ? PKT_IMU : PKT_GYRO);
+                CHECK_EQ(type, imu_pkt ? PKT_IMU : (ga_pkt ? PKT_GYRO_ACCEL : PKT_GYRO));
                 CHECK_EQ(plen, 32);
                 CHECK_EQ(p[7], node == 1 ? proto_cfg(GYRO_FS_2000, 0, ODR_800)
                                          : proto_cfg(GYRO_FS_2000, ACCEL_FS_16G, imu_pkt ? ODR_416 : ODR_1660));
                 words_from_bytes(p + 8, w, 12);
-                k = fake_imu_sample_of(w, wps);
-                CHECK(k >= 0);
-                for (s = 1; s < batch; s++) CHECK_EQ(fake_imu_sample_of(w + wps * s, wps), (k + (long)s) & 0xFFFF);
+                if (ga_pkt) {
+                    /* g0 a0 g1 g2: the accelerometer sample is sample k's, and k is a multiple of 3 (decimation) */
+                    k = fake_imu_sample_of(w, 6);
+                    CHECK(k >= 0 && k % 3 == 0);
+                    CHECK_EQ(fake_imu_sample_of(w + 6, 3), (k + 1) & 0xFFFF);
+                    CHECK_EQ(fake_imu_sample_of(w + 9, 3), (k + 2) & 0xFFFF);
+                    accel_pkts++;
+                } else {
+                    k = fake_imu_sample_of(w, wps);
+                    CHECK(k >= 0);
+                    for (s = 1; s < batch; s++) CHECK_EQ(fake_imu_sample_of(w + wps * s, wps), (k + (long)s) & 0xFFFF);
+                }
                 if (last_k[node] >= 0 && k != last_k[node] + 1) {
                     /* samples missing: in packets lost on the air, or where the sensor FIFO overflowed */
                     if (k - last_k[node] - 1 > (long)batch * (long)lost_since_gyro[node]) {
@@ -601,12 +686,19 @@ static void run_system(const scenario_t *sc)
            "latency %ld us\n",
            nf, rx_status, (unsigned)rx.packets_rx, rx.st.serial_drops + rx.queue_drops, rx.rx_overflows, rx_lat_max);
     CHECK(rx_status >= (unsigned)sc->seconds);
+    if (sc->accel_left == IMU_ACCEL_DEC3) {
+        /* the accelerometer at 1660 / 3 = 553 Hz: at least 200 Hz, however many packets the outages took */
+        printf("    accelerometer: %u GYRO_ACCEL packets, %.0f Hz\n", accel_pkts, accel_pkts / sc->seconds);
+        CHECK(accel_pkts > (unsigned)(200.0 * sc->seconds));
+    }
     CHECK_EQ(rx.st.bad_packets, 0);
     CHECK_EQ(rx.packets_rx, rxf.delivered);
     CHECK_EQ(rx.packets_rx - rx.st.serial_drops - rx.queue_drops, nf - rx_status);
     if (sc->expect_serial_drops) {
         CHECK(rx.st.serial_drops + rx.queue_drops > 100);
-        CHECK_EQ(gaps[0] + gaps[1], rx.st.serial_drops + rx.queue_drops);
+        /* every drop is a sequence gap, except drops after a node's last delivered packet (the end of the run) */
+        CHECK(gaps[0] + gaps[1] <= (unsigned)(rx.st.serial_drops + rx.queue_drops));
+        CHECK(rx.st.serial_drops + rx.queue_drops <= gaps[0] + gaps[1] + 8u);
     } else {
         CHECK_EQ(rx.st.serial_drops + rx.queue_drops, 0);
         if (sc->n_outages == 0) CHECK(rx_lat_max < 8000);
@@ -653,8 +745,8 @@ static void test_receiver_bad_packets(void)
     rx_step(&rx);
     pkt[0] = (uint8_t)((2u << 6) | 0); /* version 2 */
     fake_nrf_inject(&rxf, 1, pkt, len);
-    pkt[0] = (uint8_t)((1u << 6) | (3u << 4)); /* reserved type */
-    fake_nrf_inject(&rxf, 1, pkt, len);
+    pkt[0] = (uint8_t)((1u << 6) | (3u << 4)); /* GYRO_ACCEL of 14 bytes: too short for its accelerometer */
+    fake_nrf_inject(&rxf, 1, pkt, 14);
     pkt[0] = (uint8_t)(1u << 6);
     fake_nrf_inject(&rxf, 1, pkt, 15); /* GYRO of 7 bytes payload */
     rx_step(&rx);
@@ -696,17 +788,41 @@ static void test_receiver_bad_packets(void)
     rx_step(&rx);
     CHECK_EQ(rx.radio_reinits, 1);
     CHECK_EQ(rxf.regs[NRF_CONFIG], NRF_PRX_CONFIG);
+    /* GYRO_ACCEL packets (every length) are forwarded unchanged */
+    {
+        static const int16_t a[3] = {-2000, 32767, -32768};
+        uint8_t n, before = (uint8_t)rx.frames_out;
+        for (n = 1; n <= PKT_GYRO_ACCEL_MAX_SAMPLES; n++) {
+            h.seq = (uint16_t)(100 + n);
+            len = proto_pack_gyro_accel(pkt, &h, (const int16_t(*)[3])g, a, n);
+            CHECK_EQ(len, 14 + 6 * n);
+            CHECK_EQ(pkt[0], (1u << 6) | (3u << 4));
+            fake_nrf_inject(&rxf, 1, pkt, len);
+            rx_step(&rx);
+            CHECK_EQ(rx.frames_out, before + n);
+            nf = split_frames(ser.buf, ser.len, frames, 16);
+            CHECK_EQ(frames[nf - 1].type, FRAME_RADIO);
+            CHECK_EQ(frames[nf - 1].len, 4 + len);
+            CHECK(memcmp(frames[nf - 1].body + 4, pkt, len) == 0);
+        }
+        CHECK_EQ(rx.st.bad_packets, 5);
+    }
     CHECK_EQ(rxf.spi_errors, 0);
-    printf("  receiver: bad packets counted and dropped, rx overflow, status counters, radio re-init ok\n");
+    printf("  receiver: bad packets counted and dropped, rx overflow, status counters, radio re-init, GYRO_ACCEL "
+           "forwarded ok\n");
 }
 
 int main(void)
 {
     static const outage_t outages[2] = {{1.0, 2.6, 0}, {3.0, 3.3, 1}};
-    static const scenario_t normal = {"two nodes, 24 % first-try loss, micros wrap", 4.0, 1000000, NULL, 0, 0, 0};
-    static const scenario_t outage = {"link outages 1.6 s left / 0.3 s right", 6.0, 1000000, outages, 2, 0, 0};
-    static const scenario_t slow = {"receiver UART at 115200 (too slow)", 2.0, 115200, NULL, 0, 1, 0};
-    static const scenario_t imu = {"left node with accelerometer (IMU packets, 416 Hz)", 3.0, 1000000, NULL, 0, 0, 1};
+    static const scenario_t normal = {"two nodes (left GYRO_ACCEL), 24 % first-try loss, micros wrap", 4.0, 1000000,
+                                      NULL, 0, 0, IMU_ACCEL_DEC3};
+    static const scenario_t outage = {"link outages 1.6 s left / 0.3 s right", 6.0, 1000000, outages, 2, 0,
+                                      IMU_ACCEL_DEC3};
+    static const scenario_t slow = {"receiver UART at 115200 (too slow)", 2.0, 115200, NULL, 0, 1, IMU_ACCEL_DEC3};
+    static const scenario_t gyro = {"left node gyro only (GYRO packets)", 2.0, 1000000, NULL, 0, 0, IMU_ACCEL_OFF};
+    static const scenario_t imu = {"left node with accelerometer on every sample (IMU packets, 416 Hz)", 3.0, 1000000,
+                                   NULL, 0, 0, IMU_ACCEL_EVERY};
     printf("test_drivers:\n");
     test_lsm6ds33();
     test_l3gd20h();
@@ -715,6 +831,7 @@ int main(void)
     run_system(&normal);
     run_system(&outage);
     run_system(&slow);
+    run_system(&gyro);
     run_system(&imu);
     printf("test_drivers: all ok\n");
     return 0;

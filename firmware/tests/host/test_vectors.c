@@ -33,7 +33,7 @@ typedef struct {
     int have_radio, have_rx;
     unsigned type, node, seq, cfg;
     unsigned long t_us, rx_t_us;
-    int16_t samples[4][6];
+    int16_t samples[4][6]; /* rows as in the vector: 3 (g) or 6 (i) values */
     unsigned nsamples, width;
     proto_node_status_t status;
     int have_status;
@@ -65,6 +65,12 @@ static void check_vector(const vector_t *v)
             len = proto_pack_gyro(pkt, &h, (const int16_t(*)[3])g, (uint8_t)v->nsamples);
         } else if (v->type == PKT_IMU) {
             len = proto_pack_imu(pkt, &h, (const int16_t(*)[6])v->samples, (uint8_t)v->nsamples);
+        } else if (v->type == PKT_GYRO_ACCEL) {
+            /* line 0: g0 then a0 (6 values); later lines: gyro only */
+            int16_t g[3][3];
+            unsigned i;
+            for (i = 0; i < v->nsamples; i++) memcpy(g[i], v->samples[i], sizeof g[i]);
+            len = proto_pack_gyro_accel(pkt, &h, (const int16_t(*)[3])g, &v->samples[0][3], (uint8_t)v->nsamples);
         } else {
             CHECK(v->have_status);
             len = proto_pack_status(pkt, &h, &v->status);
@@ -157,12 +163,33 @@ static void test_primitives(void)
         pkt[7] = 0x84;
         pkt[0] = (uint8_t)((2u << 6) | 3u);
         CHECK_EQ(proto_packet_check(pkt, 14), PKT_ERR_VERSION);
-        pkt[0] = (uint8_t)((1u << 6) | (3u << 4));
-        CHECK_EQ(proto_packet_check(pkt, 14), PKT_ERR_TYPE);
+        pkt[0] = (uint8_t)((1u << 6) | (3u << 4)); /* type 3 is GYRO_ACCEL now: 14 bytes are too short for it */
+        CHECK_EQ(proto_packet_check(pkt, 14), PKT_ERR_LENGTH);
         CHECK_EQ(proto_pack_imu(pkt, &h, (const int16_t(*)[6])s, 2), 32);
         CHECK_EQ(pkt[0], (1u << 6) | (1u << 4) | 3u);
         CHECK_EQ(proto_packet_check(pkt, 32), PKT_OK);
         CHECK_EQ(proto_packet_check(pkt, 26), PKT_ERR_LENGTH);
+        {
+            /* GYRO_ACCEL: g0 a0 g1 g2, 1..3 gyro samples */
+            static const int16_t a[3] = {100, -200, 300};
+            CHECK_EQ(proto_pack_gyro_accel(pkt, &h, (const int16_t(*)[3])g, a, 0), 0);
+            CHECK_EQ(proto_pack_gyro_accel(pkt, &h, (const int16_t(*)[3])g, a, 4), 0);
+            g[0][0] = 7;
+            g[1][2] = -9;
+            CHECK_EQ(proto_pack_gyro_accel(pkt, &h, (const int16_t(*)[3])g, a, 3), 32);
+            CHECK_EQ(pkt[0], (1u << 6) | (3u << 4) | 3u);
+            CHECK_EQ((int16_t)proto_get_u16(pkt + 8), 7);
+            CHECK_EQ((int16_t)proto_get_u16(pkt + 14), 100);
+            CHECK_EQ((int16_t)proto_get_u16(pkt + 18), 300);
+            CHECK_EQ((int16_t)proto_get_u16(pkt + 24), -9);
+            CHECK_EQ(proto_packet_check(pkt, 32), PKT_OK);
+            CHECK_EQ(proto_packet_check(pkt, 26), PKT_OK);
+            CHECK_EQ(proto_packet_check(pkt, 20), PKT_OK);
+            CHECK_EQ(proto_packet_check(pkt, 14), PKT_ERR_LENGTH); /* no room for its accelerometer */
+            CHECK_EQ(proto_packet_check(pkt, 8), PKT_ERR_LENGTH);
+            CHECK_EQ(proto_packet_check(pkt, 23), PKT_ERR_LENGTH);
+            CHECK_EQ(proto_pack_gyro_accel(pkt, &h, (const int16_t(*)[3])g, a, 1), 20);
+        }
     }
 }
 
@@ -196,6 +223,7 @@ int main(int argc, char **argv)
             v.have_radio = 1;
             v.width = v.type == PKT_IMU ? 6 : 3;
         } else if ((line[0] == 'g' || line[0] == 'i') && line[1] == ' ') {
+            /* g: gyro sample; i: gyro + accelerometer sample (IMU packets; the first sample of GYRO_ACCEL) */
             int vals[6];
             int got = sscanf(line + 2, "%d %d %d %d %d %d", &vals[0], &vals[1], &vals[2], &vals[3], &vals[4],
                              &vals[5]);
@@ -242,7 +270,7 @@ int main(int argc, char **argv)
     }
     fclose(f);
     CHECK(!in_vector);
-    CHECK(count >= 8);
+    CHECK(count >= 11);
     printf("test_vectors: %u vectors match, CRC/COBS primitives ok\n", count);
     return 0;
 }

@@ -3,8 +3,10 @@
  * a register-level nRF24L01+ (tests/host/fake_nrf24.c) on the SPI bus (MOSI/MISO through simavr's SPI IRQs,
  * CSN on PB2, CE on PB1), and two simulated wheel nodes whose own fake radios (configured by the real
  * drivers/nrf24.c, compiled for the host) transmit to it over a fake air: packets at the wheel nodes' real rate
- * (1660 Hz / 4 samples each = 830 packets/s together), 24 % of first attempts lost (collisions) and retried
- * after ARD, no ACK while the receiver's RX FIFO is full, deliberate sequence gaps, STATUS packets each second.
+ * (GYRO_ACCEL, 3 gyro samples and one accelerometer sample each at 1660 Hz: 553 packets/s a node, 1107 together;
+ * node 1 sends every fifth packet as a 4-sample GYRO packet, as firmware 1 did), 31 % of first attempts lost
+ * (collisions, docs/protocol.md section 4) and retried after ARD, no ACK while the receiver's RX FIFO is full,
+ * deliberate sequence gaps, STATUS packets each second.
  * The UART output is captured byte by byte. Time is simulated (bounded by SIM_SECONDS), not wall time.
  *
  * Usage: sim_receiver FIRMWARE.elf OUTDIR SIM_SECONDS SEED
@@ -96,18 +98,24 @@ static void node_step(sim_node_t *n, uint64_t now)
     uint8_t pkt[PKT_MAX_LEN];
     proto_header_t h;
     fake_nrf_current = &n->radio;
-    while ((double)now >= n->next_sample_ns + 3.0 * n->dt_ns) {
-        /* the fourth sample is in: the node sends the packet (after its FIFO read, ~150 us, with jitter) */
-        int16_t g[4][3];
-        unsigned i, w;
-        for (i = 0; i < 4; i++) {
+    for (;;) {
+        /* the packet's last sample is in: the node sends it (after its FIFO read, ~150 us, with jitter) */
+        int16_t g[4][3], a[3];
+        unsigned i, w, ns = n->id == 1 && n->packets % 5 == 4 ? 4u : 3u;
+        if ((double)now < n->next_sample_ns + (ns - 1) * n->dt_ns) break;
+        for (i = 0; i < ns; i++) {
             for (w = 0; w < 3; w++) g[i][w] = (int16_t)(uint16_t)rnd();
         }
+        for (w = 0; w < 3; w++) a[w] = (int16_t)(uint16_t)rnd();
         h.node = n->id;
         h.seq = n->seq;
         h.t_us = n->clock_offset + (uint32_t)(uint64_t)(n->next_sample_ns / 1000.0);
         h.cfg = proto_cfg(GYRO_FS_2000, ACCEL_FS_16G, ODR_1660);
-        node_queue(n, pkt, proto_pack_gyro(pkt, &h, (const int16_t(*)[3])g, 4));
+        if (ns == 4) {
+            node_queue(n, pkt, proto_pack_gyro(pkt, &h, (const int16_t(*)[3])g, 4));
+        } else {
+            node_queue(n, pkt, proto_pack_gyro_accel(pkt, &h, (const int16_t(*)[3])g, a, 3));
+        }
         n->seq++;
         n->packets++;
         for (i = 0; i < n->n_gaps; i++) {
@@ -118,7 +126,7 @@ static void node_step(sim_node_t *n, uint64_t now)
                 fprintf(log_f, "gap %u %u\n", n->id, n->gap_len[i]);
             }
         }
-        n->next_sample_ns += 4.0 * n->dt_ns;
+        n->next_sample_ns += ns * n->dt_ns;
     }
     if ((double)now >= n->next_status_ns) {
         proto_node_status_t st = {3800, 5, 0x01, 0x69, 0, 0, FW_VERSION};
@@ -177,7 +185,7 @@ static void node_setup(sim_node_t *n, uint8_t id, uint16_t seq0, uint32_t clock_
     n->next_status_ns = (double)inject_from_ns + 1e9 * 0.25 + phase_ns;
     fake_nrf_init(&n->radio, 1000u + id);
     n->radio.peer = &rx_radio;
-    n->radio.first_try_loss = 0.24;
+    n->radio.first_try_loss = 0.31;
     c.channel = NRF_CHANNEL;
     c.addr[0] = (uint8_t)(NRF_ADDR_NODE0_LSB + id);
     c.addr[1] = (uint8_t)(NRF_ADDR_BASE);

@@ -16,4 +16,5 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "decode": ("decode", "decode a raw capture (wheel frames, NMEA, VectorNav) to JSON lines"),
     "echo": ("echo", "print what the gateway publishes over Zenoh"),
     "demo": ("demo", "the gateway on a simulated car through virtual serial ports, publishing over Zenoh"),
+    "certs": ("certs", "make and show the certificates of Zenoh's mutual TLS (CA, vehicles, clients, routers)"),
 }

@@ -5,7 +5,9 @@ It runs, each in its own process:
 1. the simulator in ``--serial`` mode (`serialsim`): the drive is written (with truth) and then played in real time
    into two pseudo-terminals, the wheel receiver's frames on one, NMEA on the other;
 2. the daemon, ``inertial-gateway run --config gateway.toml``, with a gateway.toml generated here that points at
-   the ptys (schema: `config.GatewayConfig`; Zenoh listens on tcp/0.0.0.0:7447 unless ``--zenoh-port``), and
+   the ptys (schema: `config.GatewayConfig`; Zenoh listens on tcp/127.0.0.1:7447, loopback only, the port set by
+   ``--zenoh-port``; with ``--tls`` on tls/0.0.0.0:7447 with mutual TLS and access control, the CA and the
+   certificates made by `certs init` in ``<out>/pki``, the client ``viewer`` the one reader), and
    recording every raw byte and output into an MCAP file;
 3. ``inertial-gateway echo`` printing what the gateway publishes (into echo.log; its latest line is shown here);
 
@@ -34,6 +36,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from ..security import TlsFiles
 
 PY = sys.executable
 
@@ -103,8 +107,13 @@ def _toml_str(s: str) -> str:
     return json.dumps(s)
 
 
-def gateway_toml(vehicle_toml: Path, ports: dict[str, Any], zenoh_port: int, record_dir: Path) -> str:
-    """A gateway.toml for the simulated vehicle and the simulator's ptys (sections of `config.GatewayConfig`)."""
+FOXGLOVE_LISTEN = "127.0.0.1:8765"  # the demo's live Foxglove server
+
+
+def gateway_toml(vehicle_toml: Path, ports: dict[str, Any], zenoh_port: int, record_dir: Path,
+                 tls: TlsFiles | None = None, readers: tuple[str, ...] = ()) -> str:
+    """A gateway.toml for the simulated vehicle and the simulator's ptys (sections of `config.GatewayConfig`);
+    loopback only, or with ``tls`` (the gateway's files) mTLS on every interface, ``readers`` may read."""
     import tomllib
 
     with vehicle_toml.open("rb") as fh:
@@ -132,7 +141,28 @@ def gateway_toml(vehicle_toml: Path, ports: dict[str, Any], zenoh_port: int, rec
         f"format = {_toml_str(ports.get('gps_format', 'nmea'))}",
         "",
         "[zenoh]",
-        f'listen = ["tcp/0.0.0.0:{zenoh_port}"]',
+        f'listen = ["tls/0.0.0.0:{zenoh_port}"]' if tls else f'listen = ["tcp/127.0.0.1:{zenoh_port}"]',
+        "",
+    ]
+    if tls is not None:
+        lines += [
+            "[zenoh.tls]",
+            f"ca = {_toml_str(tls.ca)}",
+            f"cert = {_toml_str(tls.cert)}",
+            f"key = {_toml_str(tls.key)}",
+            "client_auth = true",
+            "",
+            "[zenoh.access]",
+            f"readers = [{', '.join(_toml_str(r) for r in readers)}]",
+            "writers = []",
+            "",
+        ]
+    lines += [
+        "[ros2]",  # the daemon as a ROS 2 node (rmw_zenoh key space, docs/ros2.md)
+        "enabled = true",
+        "",
+        "[foxglove]",  # the live Foxglove WebSocket server
+        f"listen = {_toml_str(FOXGLOVE_LISTEN)}",
         "",
         "[record]",
         "enabled = true",
@@ -142,9 +172,15 @@ def gateway_toml(vehicle_toml: Path, ports: dict[str, Any], zenoh_port: int, rec
     return "\n".join(lines)
 
 
-def echo_command(zenoh_port: int, prefix: str) -> list[str]:
-    """``inertial-gateway echo`` connected to the daemon."""
-    return [PY, "-m", "inertial_gateway", "echo", "--connect", f"tcp/127.0.0.1:{zenoh_port}", "--prefix", prefix]
+def echo_command(zenoh_port: int, prefix: str, tls: TlsFiles | None = None) -> list[str]:
+    """``inertial-gateway echo`` connected to the daemon (over mTLS with a client's ``tls`` files)."""
+    if tls is None:
+        return [PY, "-m", "inertial_gateway", "echo", "--connect", f"tcp/127.0.0.1:{zenoh_port}", "--prefix", prefix]
+    return [PY, "-m", "inertial_gateway", "echo", "--connect", f"tls/127.0.0.1:{zenoh_port}", "--prefix", prefix,
+            "--ca", tls.ca, "--cert", tls.cert, "--key", tls.key]
+
+
+DEMO_VIEWER = "viewer"  # the client certificate of echo, the truth monitor and whoever connects from outside
 
 
 # ============================================================================================== truth monitor
@@ -302,7 +338,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--rate-hz", type=float, default=1660.0, help="gyro rate per wheel")
     p.add_argument("--gps-format", choices=("nmea", "vectornav"), default="nmea")
-    p.add_argument("--zenoh-port", type=int, default=7447, help="the daemon listens on tcp/0.0.0.0:PORT")
+    p.add_argument("--zenoh-port", type=int, default=7447,
+                   help="the daemon listens on tcp/127.0.0.1:PORT (with --tls: tls/0.0.0.0:PORT)")
+    p.add_argument("--tls", action="store_true",
+                   help="mutual TLS with access control: certificates made in OUT/pki, 'viewer' may read")
     p.add_argument("--out", default=None, help="folder for everything (default out/demo-<time>)")
     p.add_argument("--no-echo", action="store_true", help="do not start inertial-gateway echo")
     p.add_argument("--no-process", action="store_true", help="skip the offline report at the end")
@@ -357,8 +396,18 @@ def main(args: argparse.Namespace) -> int:
         print(f"demo: wheel receiver on {ports['wheels']}, GPS ({args.gps_format}) on {ports['gps']}", flush=True)
 
         config = out / "gateway.toml"
-        config.write_text(gateway_toml(drive_dir / "vehicle.toml", ports, args.zenoh_port, out / "recordings"))
-        from ..config import load_gateway
+        from ..config import load_gateway, load_vehicle
+
+        gw_tls = viewer_tls = None
+        if args.tls:
+            from ..security import make_pki
+
+            name = load_vehicle(drive_dir / "vehicle.toml").name
+            make_pki(out / "pki", [name], [DEMO_VIEWER], force=True)
+            gw_tls, viewer_tls = TlsFiles.in_dir(out / "pki", name), TlsFiles.in_dir(out / "pki", DEMO_VIEWER)
+            print(f"demo: certificates (CA, {name}, {DEMO_VIEWER}) in {out / 'pki'}", flush=True)
+        config.write_text(gateway_toml(drive_dir / "vehicle.toml", ports, args.zenoh_port, out / "recordings",
+                                       tls=gw_tls, readers=(DEMO_VIEWER,)))
 
         cfg = load_gateway(config)
         prefix = cfg.zenoh.key_prefix(cfg.vehicle.name)
@@ -368,12 +417,19 @@ def main(args: argparse.Namespace) -> int:
             out / "daemon.log",
         )
         children.append(daemon)
-        print(
-            f"demo: daemon started (config {config}, Zenoh tcp/0.0.0.0:{args.zenoh_port}, prefix {prefix})", flush=True
-        )
+        print(f"demo: daemon started (config {config}, Zenoh {cfg.zenoh.listen[0]}, prefix {prefix})", flush=True)
+        print(f"demo: Foxglove live at ws://{cfg.foxglove.listen} (Foxglove: Open connection -> Foxglove WebSocket; "
+              f"Map and 3D panels); ROS 2 topics on domain {cfg.ros2.domain_id} (docs/ros2.md)", flush=True)
+        if viewer_tls is not None:
+            print("demo: connect from this or another machine (mutual TLS, read-only) with\n"
+                  f"    inertial-gateway echo --connect tls/<this machine>:{args.zenoh_port} --prefix {prefix} "
+                  f"--ca {viewer_tls.ca} --cert {viewer_tls.cert} --key {viewer_tls.key}", flush=True)
+        else:
+            print(f"demo: connect from this machine with: inertial-gateway echo --connect "
+                  f"tcp/127.0.0.1:{args.zenoh_port} --prefix {prefix}", flush=True)
         echo = None
         if not args.no_echo:
-            echo = _start("echo", echo_command(args.zenoh_port, prefix), out / "echo.log")
+            echo = _start("echo", echo_command(args.zenoh_port, prefix, viewer_tls), out / "echo.log")
             children.append(echo)
 
         ports = _wait_json(ports_file, "t0_host", sim, timeout=60.0)
@@ -381,7 +437,8 @@ def main(args: argparse.Namespace) -> int:
         try:
             from ..client import GatewayClient
 
-            client = GatewayClient(connect=f"tcp/127.0.0.1:{args.zenoh_port}", prefix=prefix)
+            scheme = "tls" if viewer_tls is not None else "tcp"
+            client = GatewayClient(connect=f"{scheme}/127.0.0.1:{args.zenoh_port}", prefix=prefix, tls=viewer_tls)
             monitor.start(client)
         except Exception as exc:  # noqa: BLE001 - the demo still runs and reports without the live comparison
             print(f"demo: no live comparison with truth ({exc!r})", flush=True)

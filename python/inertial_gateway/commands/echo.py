@@ -5,6 +5,7 @@
     inertial-gateway echo --json --duration 10 > capture.jsonl
     inertial-gateway echo --table                           # latest value per key, redrawn in place
     inertial-gateway echo --state                           # the state queryable's reply, once
+    inertial-gateway echo --connect tls/car.local:7447 --ca pki/ca.pem --cert pki/viewer.pem --key pki/viewer.key
 
 Lines are ``<key> t=<time> field=value ...``; ``--json`` prints one JSON object per message
 (``{"key", "rx_t", "payload"}``, the payload exactly as published). ``--count N`` / ``--duration S`` stop; exit
@@ -21,9 +22,9 @@ from typing import Any
 
 from ..client import GatewayClient
 from ..messages import Diagnostics, Message, to_payload
-from .common import zenoh_endpoint_options
+from .common import tls_from_args, tls_options, zenoh_endpoint_options
 
-PARENTS = (zenoh_endpoint_options,)
+PARENTS = (zenoh_endpoint_options, tls_options)
 
 _SKIP = {"t", "key", "seq"}
 
@@ -85,6 +86,9 @@ def main(args: argparse.Namespace) -> int:
         if problem:
             print(f"inertial-gateway echo: {flag}: {problem}", file=sys.stderr)
             return 2
+    tls = tls_from_args(args, "inertial-gateway echo")
+    if isinstance(tls, int):
+        return tls
     try:
         client = GatewayClient(
             connect=args.connect,
@@ -93,6 +97,7 @@ def main(args: argparse.Namespace) -> int:
             listen=args.listen,
             multicast_scouting=False if args.no_scouting else None,
             config_file=args.zenoh_config,
+            tls=tls,
         )
     except zenoh.ZError as exc:
         print(f"inertial-gateway echo: cannot open the Zenoh session (check --connect / --listen / --mode): {exc}",

@@ -23,7 +23,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="fusion: online fixed-lag smoother or the paper's batch graph (default: config, online)")
     parser.add_argument("--config", default=None, help="gateway.toml for [filter] and [fusion] settings")
     parser.add_argument("--calibrate", action="store_true", default=None,
-                        help="estimate wheel radius scales and track width from GPS, then re-run with them")
+                        help="also the GTSAM calibration graph (both radius scales and the track width from GPS "
+                             "positions), then re-run with them")
+    parser.add_argument("--calibration", metavar="FILE", default=None,
+                        help="the vehicle's calibration: start from FILE when it exists, write it back updated "
+                             "(default: the config's [calibration] file)")
+    parser.add_argument("--no-self-calibration", action="store_true",
+                        help="use the vehicle.toml values as they are (no radius, track or compass calibration "
+                             "from this drive, no best initial heading)")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots and report.html")
     parser.add_argument("--progress", choices=("auto", "on", "off"), default="auto", help="progress bar on stderr")
 
@@ -61,7 +68,29 @@ def _summary(report: dict[str, Any]) -> str:
         lines.append(f"calibration applied: {found}" if cal.get("applied") else
                      f"calibration NOT applied (not reliable: radius sigma over 0.5 % or track over 3 %; a longer "
                      f"drive with turns and straights helps): {found}")
+    sc = report.get("self_calibration")
+    if sc:
+        lines.append("self-calibration: " + _self_calibration_line(sc))
     return "\n".join(lines)
+
+
+_SHOWN = (("radius_scale", "radius scale", 1.0, ".4f", "%.2f %%", 100.0), ("relative_scale", "relative scale", 1.0,
+          "+.4f", "%.2f %%", 100.0), ("track_width_m", "track", 1.0, ".3f", "%.3f m", 1.0),
+          ("compass_offset_deg", "compass offset", 1.0, ".1f", "%.1f deg", 1.0))
+
+
+def _self_calibration_line(sc: dict[str, Any]) -> str:
+    """The merged estimates with their sigmas, which were applied, and the file."""
+    est = sc["merged"]["estimates"]
+    parts = []
+    for key, label, _k, fmt, sigma_fmt, sigma_scale in _SHOWN:
+        e = est.get(key)
+        if e is None:
+            continue
+        mark = " (applied)" if key in sc["applied"] else ""
+        parts.append(f"{label} {format(e['value'], fmt)} +- {sigma_fmt % (sigma_scale * e['sigma'])}{mark}")
+    where = f"; written to {sc['file']}" if sc.get("saved") else ""
+    return (", ".join(parts) or "nothing observable on this drive") + where
 
 
 def main(args: argparse.Namespace) -> int:
@@ -76,6 +105,7 @@ def main(args: argparse.Namespace) -> int:
         report = process_drive(
             args.drive, args.out, filter_kind=args.filter, mode=args.mode, config=args.config,
             calibrate=args.calibrate, plots=not args.no_plots, progress=progress,
+            calibration_file=args.calibration, self_calibrate=not args.no_self_calibration,
         )
     except (DriveError, ConfigError) as exc:
         print(f"process: {exc}", file=sys.stderr)

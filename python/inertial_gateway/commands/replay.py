@@ -1,5 +1,13 @@
 """``inertial-gateway replay REC.mcap [--check] [--publish]``: a recording fed back through the core
-(`recording.replay`), its report printed."""
+(`recording.replay`), its report printed.
+
+With ``--publish`` the outputs go out over Zenoh as the daemon's would, under the same rules: a plain listen
+endpoint off loopback is refused (exit 2) unless the configuration allows it; ``--ca/--cert/--key`` publish over
+mutual TLS with access control (``--reader CN``: who may read; default the configuration's readers), e.g.
+
+    inertial-gateway replay rec.mcap --publish --realtime --listen tls/127.0.0.1:7448 \
+        --ca pki/ca.pem --cert pki/car.pem --key pki/car.key --reader viewer
+"""
 
 from __future__ import annotations
 
@@ -9,12 +17,12 @@ import json
 import math
 import sys
 
-from ..config import ConfigError, GatewayConfig, load_gateway
+from ..config import ConfigError, GatewayConfig, ZenohAccessConfig, ZenohTlsConfig, load_gateway, zenoh_exposure_problem
 from ..diagnostics import setup_logging
 from ..recording import DEFAULT_IGNORE, RecordingReader, canonical, not_a_recording, replay
-from .common import zenoh_endpoint_options
+from .common import tls_from_args, tls_options, zenoh_endpoint_options
 
-PARENTS = (zenoh_endpoint_options,)  # --connect / --listen: with --publish
+PARENTS = (zenoh_endpoint_options, tls_options)  # --connect / --listen / --ca --cert --key: with --publish
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``inertial-gateway replay``: pacing, ``--check`` with its ignores, ``--publish`` over Zenoh."""
@@ -27,6 +35,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--publish", action="store_true", help="also publish the outputs over Zenoh")
     parser.add_argument("--prefix", help="with --publish: key prefix (default: the configuration's)")
+    parser.add_argument("--reader", action="append", default=[], metavar="CN",
+                        help="with --publish over TLS: a certificate common name that may read (repeatable)")
     parser.add_argument("--max-mismatches", type=int, default=20, help="mismatches to print (default 20)")
     parser.add_argument(
         "--ignore",
@@ -71,6 +81,21 @@ def main(args: argparse.Namespace) -> int:
             zc = dataclasses.replace(zc, connect=tuple(args.connect))
         if args.listen:
             zc = dataclasses.replace(zc, listen=tuple(args.listen))
+        tls = tls_from_args(args, "inertial-gateway replay")
+        if isinstance(tls, int):
+            return tls
+        if tls is not None:
+            if not tls.cert:
+                print("inertial-gateway replay: --publish over TLS needs --cert and --key (the gateway's)",
+                      file=sys.stderr)
+                return 2
+            zc = dataclasses.replace(zc, tls=ZenohTlsConfig(ca=tls.ca, cert=tls.cert, key=tls.key))
+        if args.reader:
+            zc = dataclasses.replace(zc, access=ZenohAccessConfig(readers=tuple(args.reader)))
+        problem = zenoh_exposure_problem(zc)
+        if problem:
+            print(f"inertial-gateway replay: --publish: {problem} (or --listen tcp/127.0.0.1:PORT)", file=sys.stderr)
+            return 2
         publisher = ZenohOutput(zc, args.prefix or zc.key_prefix(cfg.vehicle.name))
         publish = publisher.put
     try:
@@ -99,6 +124,7 @@ def main(args: argparse.Namespace) -> int:
             print(
                 f"compared {report.compared}: {report.equal} equal, {report.mismatch_count} differ; "
                 f"missing {report.missing}; extra {report.extra}"
+                + (f"; new keys (not in the recording, not compared) {report.new_keys}" if report.new_keys else "")
             )
             for m in report.mismatches:
                 print(f"  {m['key']}[{m['index']}]: recorded {canonical(m['recorded'])}")

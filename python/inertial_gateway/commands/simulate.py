@@ -34,6 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="gyro rate per wheel, 10 .. 20000 (default 1660)")
     parser.add_argument("--duration-scale", type=_float_in(0.01, 100.0), default=1.0,
                         help="scale straights and standstills, 0.01 .. 100 (default 1)")
+    parser.add_argument("--no-gps-speed", action="store_true",
+                        help="gps.csv without the Doppler speed_m_s, course_deg columns (a positions-only receiver)")
     parser.add_argument("--serial", action="store_true", help="play the drive in real time into pseudo-terminals")
     parser.add_argument("--ports-file", help="--serial: write the pty paths (JSON) here")
     parser.add_argument("--gps-format", choices=("nmea", "vectornav"), default="nmea", help="--serial: GPS port format")
@@ -67,7 +69,7 @@ def main(args: argparse.Namespace) -> int:
         flush=True,
     )
     if args.out:
-        write_drive(drive, args.out)
+        write_drive(drive, args.out, gps_speed=not args.no_gps_speed)
         print(f"wrote {args.out} in {time.perf_counter() - t1:.1f} s", flush=True)
     if args.serial:
         from ..sim.player import play_drive

@@ -212,13 +212,30 @@ def propagate_cov(cov: F64, inc: gtsam.Pose2, inc_cov: F64) -> F64:
 # ================================================================================================ alignment
 
 
-def align_2d(p: F64, g: F64, w0: F64 | None = None, iterations: int = 10) -> tuple[float, F64, float, F64, float]:
-    """Robust 2-D rigid alignment g ~ R p + t (iteratively reweighted Kabsch, Huber weights, hard rejection).
+def align_2d(p: F64, g: F64, w0: F64 | None = None, iterations: int = 10,
+             with_scale: bool = False) -> tuple[float, F64, float, F64, float]:
+    """Robust 2-D rigid alignment g ~ R p + t (iteratively reweighted Kabsch, Huber weights, hard rejection); with
+    ``with_scale`` a similarity g ~ s R p + t (Umeyama), its scale in `align_2d_scale`.
 
     Returns (theta, t, residual scale, weights, rotation sigma).
     """
+    theta, tr, scale, w, sigma_rot, _ = _align(p, g, w0, iterations, with_scale)
+    return theta, tr, scale, w, sigma_rot
+
+
+def align_2d_scale(p: F64, g: F64, iterations: int = 10) -> tuple[float, float, float, F64, float]:
+    """Robust 2-D similarity g ~ s R p + t: returns (s, theta, residual scale, weights, spread), ``spread`` the
+    weighted sum of squared distances of p from its centroid (m^2): the scale's sigma is about residual / sqrt(spread)."""
+    theta, _tr, scale, w, _sig, s = _align(p, g, None, iterations, True)
+    sw = max(w.sum(), 1e-9)
+    cp = (w[:, None] * p).sum(0) / sw
+    return s, theta, scale, w, float((w * ((p - cp) ** 2).sum(1)).sum())
+
+
+def _align(p: F64, g: F64, w0: F64 | None, iterations: int,
+           with_scale: bool) -> tuple[float, F64, float, F64, float, float]:
     w = np.ones(len(p)) if w0 is None else w0.copy()
-    theta, tr, scale = 0.0, np.zeros(2), 1.0
+    theta, tr, scale, sim = 0.0, np.zeros(2), 1.0, 1.0
     for _ in range(iterations):
         sw = w.sum()
         if sw <= 0:
@@ -230,6 +247,9 @@ def align_2d(p: F64, g: F64, w0: F64 | None = None, iterations: int = 10) -> tup
         theta = math.atan2(h[0, 1] - h[1, 0], h[0, 0] + h[1, 1])
         c, s = math.cos(theta), math.sin(theta)
         rot = np.array([[c, -s], [s, c]])
+        if with_scale:
+            sim = float(math.hypot(h[0, 0] + h[1, 1], h[0, 1] - h[1, 0]) / max((w * (dp**2).sum(1)).sum(), 1e-12))
+            rot = sim * rot
         tr = cg - rot @ cp
         r = np.linalg.norm(g - (p @ rot.T + tr), axis=1)
         scale = max(1.4826 * float(np.median(r[w > 0])) if (w > 0).any() else 1.0, 0.5)
@@ -238,7 +258,7 @@ def align_2d(p: F64, g: F64, w0: F64 | None = None, iterations: int = 10) -> tup
     cp = (w[:, None] * p).sum(0) / sw
     spread = float((w * ((p - cp) ** 2).sum(1)).sum())
     sigma_rot = max(scale, 1.0) / math.sqrt(max(spread, 1e-9))
-    return theta, tr, scale, w, sigma_rot
+    return theta, tr, scale, w, sigma_rot, sim
 
 
 def circmean(a: F64) -> float:

@@ -2,10 +2,10 @@
 
 - `mcap`: the file layout, `Recorder` (writer, kill -9 safe), `RecordingReader` / `read_recording` (reader).
 - `replay`: a recording fed back through `core.GatewayCore`, the outputs compared with the recorded ones.
-- `export`: a recording written as a drive in the interchange layout.
+- `export`: a recording written as a drive in the interchange layout, or its outputs as a ROS 2 bag.
 """
 
-from .export import export_drive
+from .export import export_drive, export_ros2_bag
 from .mcap import (
     METADATA_NAME,
     RAW_ENCODING,
@@ -34,6 +34,7 @@ __all__ = [
     "canonical",
     "config_to_doc",
     "export_drive",
+    "export_ros2_bag",
     "not_a_recording",
     "ns_to_t",
     "read_metadata",

@@ -1,5 +1,6 @@
 """Export: a recording written as a drive in the interchange layout (imu.csv, gps.csv, heading.csv, vehicle.toml),
-with the daemon's decoder (`speedcore.FrameDecoder`), clock mapping (`timesync`) and GNSS parser (`gnss.GnssParser`)."""
+with the daemon's decoder (`speedcore.FrameDecoder`), clock mapping (`timesync`) and GNSS parser (`gnss.GnssParser`);
+or its outputs as a ROS 2 bag (`export_ros2_bag`)."""
 
 from __future__ import annotations
 
@@ -150,3 +151,65 @@ def export_drive(
         "gnss": parser.stats if parser is not None else {},
         "clock_resets": {str(n): m.sync.resets for n, m in mappers.items()},
     }
+
+
+def export_ros2_bag(rec_path: str | os.PathLike[str], out_path: str | os.PathLike[str], mapper: Any) -> dict[str, Any]:
+    """Write a recording's outputs as a ROS 2 bag (rosbag2, MCAP storage: profile ``ros2``, schemas ``ros2msg``,
+    CDR messages) that ``ros2 bag play`` and Foxglove read.
+
+    ``mapper`` turns outputs into ROS messages: ``ros2.Ros2Mapper`` (the live ROS 2 output's, so the bag holds
+    what the daemon publishes: /odom, /odometry/filtered, /gps/fix, the wheel twists, /tf and /tf_static);
+    it is passed in by the command (the recording layer does not import the runtime). Each message is logged at
+    the host time of its output in the recording; its header stamp is the sample time. ``out_path`` ending in
+    ``.mcap`` is one MCAP file (what `ros2 bag play BAG.mcap` and Foxglove open), else a bag folder with
+    ``metadata.yaml`` and the MCAP file. Returns a summary (messages per topic)."""
+    import shutil
+    import tempfile
+
+    from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    from .mcap import t_to_ns
+
+    out = Path(out_path)
+    single = out.suffix == ".mcap"
+    if out.exists():
+        if out.is_dir():
+            shutil.rmtree(out)
+        else:
+            out.unlink()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".ros2-bag-", dir=out.parent))
+    bag_dir = tmp / (out.stem if single else out.name)
+    reader = RecordingReader(rec_path)
+    counts: dict[str, int] = defaultdict(int)
+    never = QosTime(0, 0)
+    try:
+        with Writer(bag_dir, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+            conns = {}
+            for spec in mapper.topics():
+                qos = Qos(QosHistory.KEEP_LAST, spec.depth, QosReliability(spec.reliability),
+                          QosDurability(spec.durability), never, never, QosLiveliness.AUTOMATIC, never, False)
+                conns[spec.name] = writer.add_connection(spec.name, spec.typename, typestore=mapper.typestore,
+                                                         offered_qos_profiles=[qos])
+            first = True
+            for rec in reader:
+                if rec.kind != "output":
+                    continue
+                ns = t_to_ns(rec.t_host)
+                msgs = list(mapper.convert(rec.channel, rec.data))
+                if first:
+                    msgs = list(mapper.static_messages(rec.t_host)) + msgs
+                    first = False
+                for spec, msg, _stamp in msgs:
+                    writer.write(conns[spec.name], ns, mapper.serialize(spec, msg))
+                    counts[spec.name] += 1
+        if single:
+            (mcap_file,) = bag_dir.glob("*.mcap")
+            mcap_file.replace(out)
+        else:
+            bag_dir.replace(out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return {"recording": str(rec_path), "out": str(out), "complete": reader.complete, "read_error": reader.error,
+            "messages": dict(counts)}

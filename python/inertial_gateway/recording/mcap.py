@@ -9,6 +9,11 @@ File layout (docs/zenoh-payloads.md has the contract with the daemon):
 - one channel per output key (topic = the Zenoh key suffix, e.g. ``wheels/left/speed``) with a JSON schema
   (schema encoding ``jsonschema``) and message encoding ``json``: Foxglove Studio opens the file directly.
 - a metadata record ``inertial-gateway`` with versions and the gateway configuration (``config_json``).
+- with ``views`` (the daemon passes `foxglove.RecordingViews` when ``[foxglove] record``): channels in Foxglove's
+  schemas (``foxglove.LocationFix``, ``foxglove.PoseInFrame``, ``foxglove.FrameTransforms``; JSON schema and
+  encoding) derived from the outputs, for Foxglove's Map and 3D panels. Their channel metadata ``derived_from``
+  names the output key; `RecordingReader` leaves them out (``derived=True`` reads them), so replay and export see
+  the same file as before.
 
 Durability: messages go into zstd-compressed chunks, and a chunk is closed, written and flushed to the OS at least
 every ``chunk_s`` seconds of host time (a background thread closes a chunk that has messages older than
@@ -33,6 +38,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any, NamedTuple, Self
 
+from ..calibration import Calibration
 from ..config import GatewayConfig, parse_gateway
 from ..messages import RAW_GPS, RAW_TICK, RAW_WHEELS, dumps_payload, json_default, json_schema
 
@@ -90,6 +96,8 @@ def config_to_doc(cfg: GatewayConfig) -> dict[str, Any]:
         "fusion": table(cfg.fusion),
         "record": table(cfg.record),
         "odometry": table(cfg.odometry),
+        "ros2": table(cfg.ros2),
+        "foxglove": table(cfg.foxglove),
         "logging": {"level": cfg.log_level},
     }
 
@@ -103,6 +111,9 @@ class Recorder:
     ``raw(channel, t_host, data)`` records serial bytes (channel ``raw/wheels`` or ``raw/gps``; ``wheels`` and
     ``gps`` are accepted too), ``tick(t_host)`` a core tick, ``output(key, t_host, payload)`` a published
     payload. ``config`` (a `GatewayConfig`) is stored in the metadata and gives the raw channels their ``format``.
+    ``views`` (optional): an object with ``keys`` (the output keys it maps) that is called ``views(key, payload)``
+    for each output of those keys and returns ``[(topic, schema name, JSON schema bytes, JSON message bytes)]``,
+    written as derived channels (module docstring).
     """
 
     def __init__(
@@ -113,6 +124,7 @@ class Recorder:
         metadata: dict[str, str] | None = None,
         compression: str = "zstd",
         fsync: bool = True,
+        views: Any = None,
     ) -> None:
         from mcap.writer import CompressionType, Writer
 
@@ -128,6 +140,10 @@ class Recorder:
         self._writer = Writer(self._fh, chunk_size=16 * 1024 * 1024, compression=comp)
         self._lock = threading.Lock()
         self._channels: dict[str, int] = {}
+        self._views = views
+        self._view_keys: frozenset[str] = frozenset(getattr(views, "keys", ())) if views is not None else frozenset()
+        self._view_channels: dict[str, int] = {}
+        self.view_errors = 0
         self._formats: dict[str, str] = {}
         if config is not None:
             self._formats = {RAW_WHEELS: config.wheels_serial.format, RAW_GPS: config.gps_serial.format}
@@ -177,6 +193,28 @@ class Recorder:
             self._channels[key] = cid
         return cid
 
+    def _view_channel(self, topic: str, schema_name: str, schema: bytes, key: str) -> int:
+        cid = self._view_channels.get(topic)
+        if cid is None:
+            sid = self._writer.register_schema(name=schema_name, encoding="jsonschema", data=schema)
+            cid = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=sid,
+                                                metadata={"derived_from": key})
+            self._view_channels[topic] = cid
+        return cid
+
+    def _add_views(self, key: str, t_host: float, data: bytes) -> None:
+        """The derived channels of one output (lock held); a failing view is counted, never raised."""
+        assert self._views is not None
+        try:
+            views = self._views(key, json.loads(data))
+        except Exception as exc:  # noqa: BLE001 - a view must not lose the recording
+            self.view_errors += 1
+            if self.view_errors <= 5:
+                log.warning("recording view failed: %s: %r", key, exc)
+            return
+        for topic, schema_name, schema, msg in views:
+            self._add(self._view_channel(topic, schema_name, schema, key), t_host, msg)
+
     # ------------------------------------------------------------------------------------------------ writing
 
     def _add(self, cid: int, t_host: float, data: bytes) -> None:
@@ -219,6 +257,8 @@ class Recorder:
             if self._closed:
                 return
             self._add(self._output_channel(key), t_host, data)
+            if key in self._view_keys:
+                self._add_views(key, t_host, data)
             sync = self._maybe_flush()
         if sync:
             self._sync()
@@ -310,11 +350,14 @@ class RecordingReader:
     """Sequential reader of a recording that tolerates a truncated file (no summary, no footer, a partial chunk).
 
     Iterate it for `Record` s in file order. After iteration: ``complete`` (footer read), ``error`` (what stopped
-    the reading early, or None), ``metadata`` (name -> dict), ``channels`` (topic -> metadata).
+    the reading early, or None), ``metadata`` (name -> dict), ``channels`` (topic -> metadata). Channels derived
+    from the outputs (metadata ``derived_from``: the Foxglove channels) are left out unless ``derived`` (then
+    their messages come as kind "derived", data the decoded JSON).
     """
 
-    def __init__(self, path: str | os.PathLike[str]) -> None:
+    def __init__(self, path: str | os.PathLike[str], derived: bool = False) -> None:
         self.path = Path(path)
+        self.derived = derived
         self.complete = False
         self.error: str | None = None
         self.metadata: dict[str, dict[str, str]] = {}
@@ -333,6 +376,10 @@ class RecordingReader:
                     if isinstance(rec, Message):
                         topic, enc = topics.get(rec.channel_id, ("", ""))
                         t = ns_to_t(rec.log_time)
+                        if enc == "derived":
+                            if self.derived:
+                                yield Record("derived", topic, t, json.loads(rec.data))
+                            continue
                         if enc == "json":
                             try:
                                 payload = json.loads(rec.data)
@@ -343,8 +390,10 @@ class RecordingReader:
                         else:
                             yield Record("raw", topic, t, bytes(rec.data))
                     elif isinstance(rec, Channel):
-                        topics[rec.id] = (rec.topic, rec.message_encoding)
-                        self.channels[rec.topic] = dict(rec.metadata)
+                        derived = "derived_from" in rec.metadata
+                        topics[rec.id] = (rec.topic, "derived" if derived else rec.message_encoding)
+                        if not derived or self.derived:
+                            self.channels[rec.topic] = dict(rec.metadata)
                     elif isinstance(rec, Metadata):
                         self.metadata[rec.name] = dict(rec.metadata)
                     elif isinstance(rec, Footer):
@@ -361,6 +410,13 @@ class RecordingReader:
         if not text:
             return None
         return parse_gateway(json.loads(text), f"{self.path} (recorded config)")
+
+    def calibration(self) -> Calibration | None:
+        """The calibration the daemon started from (its file, kept in the metadata), None if it had none."""
+        if not self.metadata:
+            read_metadata(self.path, into=self)
+        text = self.metadata.get(METADATA_NAME, {}).get("calibration_json")
+        return Calibration.from_json(json.loads(text)) if text else None
 
 
 def not_a_recording(path: str | os.PathLike[str]) -> str | None:

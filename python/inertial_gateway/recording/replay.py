@@ -61,6 +61,7 @@ class ReplayReport:
     mismatches: list[dict[str, Any]] = dataclasses.field(default_factory=list)
     missing: dict[str, int] = dataclasses.field(default_factory=dict)  # recorded but not produced
     extra: dict[str, int] = dataclasses.field(default_factory=dict)  # produced but not recorded
+    new_keys: list[str] = dataclasses.field(default_factory=list)  # produced, never recorded: a newer gateway's
     complete: bool = True
     read_error: str | None = None
     wall_s: float = 0.0
@@ -69,11 +70,12 @@ class ReplayReport:
 
     @property
     def ok(self) -> bool:
-        """No mismatch and nothing recorded missing; extras are tolerated only for a truncated recording."""
+        """No mismatch and nothing recorded missing; extras are tolerated only for a truncated recording, and for
+        keys the recording never had (`new_keys`: outputs this version adds, e.g. ``calibration``)."""
         return (
             self.mismatch_count == 0
             and not any(self.missing.values())
-            and (not self.complete or not any(self.extra.values()))
+            and (not self.complete or not any(v for k, v in self.extra.items() if k not in self.new_keys))
         )
 
 
@@ -103,7 +105,11 @@ def replay(
     if core_factory is None:
         from ..core import GatewayCore
 
-        core_factory = GatewayCore
+        prior = reader.calibration()
+
+        def core_factory(c: GatewayConfig) -> Any:
+            return GatewayCore(c, prior)
+
     core = core_factory(cfg)
     report = ReplayReport(ignored=list(ignore))
     skip = _parse_ignore(ignore)
@@ -164,4 +170,6 @@ def replay(
                     )
             report.missing[key] = len(r) - n
             report.extra[key] = len(p) - n
+            if not r and p:
+                report.new_keys.append(key)
     return report

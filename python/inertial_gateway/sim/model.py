@@ -12,35 +12,58 @@ Physical models (one section each below; the numbers are in the `*Model` datacla
 
 Vehicle and path (unicycle / differential drive)
     The path is a curvature profile over arc length s: straights, and turns of angle theta at radius R entered and
-    left through clothoid ramps of the curvature. Heading psi(s) = integral kappa ds, position = integral of
-    (cos psi, sin psi) ds, in UTM metres around a real origin (default near IIT Kharagpur, zone 45N). The speed
-    profile v(s) is the fastest one under each segment's speed limit with bounded acceleration and braking,
-    starting and ending each leg (between stops) at rest; time follows from dt = ds / v, then v(t) is smoothed
-    (0.4 s triangle) to bound the jerk. Wheel speeds: v_left = v (1 - kappa b / 2), v_right = v (1 + kappa b / 2)
-    with b the track width, so v = (v_l + v_r) / 2 and yaw rate = (v_r - v_l) / b = v kappa (paper eq. 16).
-    Wheel distance s_left = s - b/2 (psi - psi0) and wheel angle phi = s_wheel / r (no slip).
+    left through clothoid ramps of the curvature (and `GnssOutage` markers, see GPS). Heading psi(s) = integral
+    kappa ds, position = integral of (cos psi, sin psi) ds, in UTM metres around a real origin (default near IIT
+    Kharagpur, zone 45N). The speed profile v(s) is the fastest one under each segment's speed limit with bounded
+    acceleration and braking, starting and ending each leg (between stops) at rest; time follows from dt = ds / v,
+    then v(t) is smoothed (0.4 s triangle) to bound the jerk. Wheel speeds: v_left = v (1 - kappa b / 2),
+    v_right = v (1 + kappa b / 2) with b the track width, so v = (v_l + v_r) / 2 and yaw rate = (v_r - v_l) / b =
+    v kappa (paper eq. 16).
+    Wheel distance s_left = s - b/2 (psi - psi0); the wheel angle phi = integral v_wheel / r_eff dt (no slip; r_eff
+    below). truth.csv holds the ground truth (v_left, v_right are ground speeds of the wheel centres).
+
+Tyres: effective rolling radius (`TyreModel`; the vehicle.toml keeps the nominal radius r0)
+    r_eff = r0 (1 + offset + offset_sigma N) (1 + growth (v_wheel / v_ref)^2 - k_load dL): a fixed offset per wheel
+    (default -2.7 % +- 0.2 %, as the WID car's 0.292 m for a nominal 0.30 m: a product that does not calibrate is
+    2.7 % long), growing with speed (+0.15 % at 10 m/s) and shrinking under load, with the wheel's relative load
+    change dL = 2 h (a_long / wheelbase + side a_lat / track) / g (rear wheels, side -1 left, +1 right; the outer
+    wheel of a turn and both rear wheels under acceleration carry more): about 0.1-0.2 % in the car's turns, in
+    opposite directions on the two wheels. truth.json has the static radius and the mean over the drive (distance /
+    wheel angle), the number a radius calibration should find.
 
 Rim sensor kinematics (rigid wheel, vehicle frame x forward, y left, z up)
-    The wheel spins about its axle (+y, positive rolling forward) at spin = v_wheel / r and yaws with the vehicle at
+    The wheel spins about its axle (+y, positive rolling forward) at spin = v_wheel / r_eff and yaws with the vehicle at
     omega_z: omega = spin e_y + omega_z e_z. In the wheel's body frame (b1, b2 in the wheel plane turning with phi,
     b3 = e_y along the axle) the gyro reads (omega_z cos phi, -omega_z sin phi, spin): the axle axis sees the spin,
     the two in-plane axes see the yaw rate turning with the wheel (their magnitude is |omega_z|). The accelerometer at
-    radius r_s on the rim reads the specific force f = a_center + alpha x p + omega x (omega x p) - g, with
+    p = r_s b1, r_s from the axle, reads the specific force f = a_center + alpha x p + omega x (omega x p) - g, with
     a_center = (dv_wheel/dt, v_wheel omega_z, 0), alpha = (-spin omega_z, dspin/dt, domega_z/dt), g = (0, 0, -9.80665):
-    gravity turning with the wheel, the centripetal spin^2 r_s and the tangential terms.
-    Mounting: the vehicle.toml ``axle_axis`` (e.g. "-z") names the sensor axis k along the axle with the sign s that
-    reads positive rolling forward; sensor axis k = s b3, axis k+1 = b1, axis k+2 = s b2 (a proper rotation), with a
-    random mounting angle on the rim (phi0).
+    gravity turning with the wheel, the centripetal -spin^2 r_s (along b1, towards the axle) and the tangential
+    dspin/dt r_s (along b2) terms.
+    Mounting (`MountModel` per wheel): r_s and a tilt. Presets: `RIM_MOUNT` r_s 0.15 m, tilt 2-5.5 deg (the WID car's
+    rim IMUs: 0.153 m, 2.1 and 5.2 deg, 21-28 m/s^2 centripetal), `HUB_MOUNT` 0.015 m, 0.5-2 deg (its hub IMUs:
+    0.6-1.4 cm, 0.3-1.5 deg); the car has `RIM_MOUNT`, the Husky 0.08 m with the rim tilts. The sensor's axes are
+    the body axes rotated by the tilt delta (uniform in the range, per wheel) about a random in-plane axis
+    (`tilt_matrix`), gyro and accelerometer alike: the axle axis reads spin cos(delta) (0.4 % low at 5 deg) and the
+    spin leaks into the in-plane axes as spin sin(delta) along a direction fixed in the sensor frame. The
+    vehicle.toml ``axle_axis`` (e.g. "-z") names the sensor axis k along the axle with the sign s that reads positive
+    rolling forward; sensor axis k = s b3', axis k+1 = b1', axis k+2 = s b2' (a proper rotation), with a random
+    mounting angle on the rim (phi0).
 
 Gyro errors (per axis, per wheel; paper eq. 1 G_meas = omega + b + eps, extended)
-    bias = turn-on bias + rate random walk + bias instability (Gauss-Markov, tau 100 s) + g-sensitivity G f;
-    plus white noise (ARW, per-sample variance from speedcore.GyroNoise), speed-dependent road vibration (band-limited
+    G_meas = (1 + scale) (omega + vibration) + bias + white: a sensitivity (scale) error per axis and wheel
+    (N(0, 0.3 %), independent; the WID car's two gyros differ by 0.2 %); bias = turn-on bias (N(0, 3 dps) on every
+    axis, axle and in-plane) + rate random walk + bias instability (Gauss-Markov, tau 100 s) + g-sensitivity G f;
+    white noise (ARW, per-sample variance from speedcore.GyroNoise), speed-dependent road vibration (band-limited
     around the suspension/tyre resonance, RMS proportional to speed), then quantisation to the full-scale setting's
-    sensitivity (docs/protocol.md table) and saturation at +-32767 counts.
+    sensitivity (docs/protocol.md table: 70 mdps/LSB at 2000 dps) and saturation at the int16 register
+    (-32768 .. 32767 counts, 2294 dps at the 2000 dps setting; the datasheet guarantees 2000): the car's axle gyro
+    saturates above 11.7 m/s (`car-tunnel` drives 13 m/s).
     The noise numbers come from `speedcore.GyroNoise.lsm6ds33()` (the LSM6DS33 datasheet, 7 mdps/sqrt(Hz)).
 Accelerometer errors
     turn-on bias, white noise (90 ug/sqrt(Hz), LSM6DS33 datasheet), vibration proportional to speed, quantisation at
-    the full scale (0.488 mg/LSB at +-16 g) and saturation.
+    the full scale (0.488 mg/LSB at +-16 g) and saturation at the int16 register (15.99 g): on the car's rim
+    (0.15 m) the centripetal term alone passes 16 g at about 10 m/s.
 Timing and radio
     Each IMU samples at ODR (1 + e) with its own oscillator error e; samples travel in radio packets of 4. A packet
     is sent after its last sample; collisions (probability from docs/protocol.md section 4) cost auto-retransmit
@@ -52,9 +75,17 @@ GPS (5 Hz)
     position error = white noise + first-order Gauss-Markov wander (slowly correlated) + rare multipath outliers of
     tens of metres (lasting one to a few fixes), plus short outages: fix = 0 (gps.csv writes them as 0,0 with
     HDOP 99.99, as loggers do; readers must ignore such rows). HDOP wanders slowly and rises around outages.
+    Tunnels: a `GnssOutage(duration_s)` marker in the segments starts an outage (fix = 0) when the vehicle drives
+    past it (`car-tunnel`: 60 s while driving at 8 m/s); truth.json lists them (``gps.tunnels_s``).
 Compass / INS yaw
     yaw = true yaw (true north, i.e. grid yaw plus the UTM meridian convergence) + offset + Gauss-Markov magnetic
-    wander + white noise.
+    wander + white noise. The car's compass is -43 deg off (the WID car's is 13-43 deg off) and wanders 5 deg.
+
+truth.json (``SimulatedDrive.meta``) holds the settings (``models``) and, per wheel (``wheels.left`` / ``.right``),
+the true value of each drawn error: ``gyro_turn_on_bias_rad_s``, ``gyro_scale_error``, ``accel_turn_on_bias_m_s2``
+(sensor axes), ``axle_tilt_deg``, ``axle_tilt_azimuth_deg``, ``axle_in_sensor`` (the true axle in sensor axes),
+``mount_radius_m``, ``mount_phase_deg``, ``radius_nominal_m``, ``radius_static_m``, ``radius_offset``,
+``radius_mean_m``, ``gyro_saturated_samples``, ``accel_saturated_samples``; vehicle.toml keeps the nominal values.
 """
 
 from __future__ import annotations
@@ -74,6 +105,7 @@ import numpy.typing as npt
 from .. import speedcore
 from ..config import VehicleConfig, WheelConfig
 from ..gnss import wrap_angle
+from ..interchange import Drive, GpsData, HeadingData, ImuData, TruthData
 
 F64 = npt.NDArray[np.float64]
 
@@ -104,6 +136,8 @@ class GyroModel:
     turn_on_bias_dps: float = 3.0  # sigma per axis; datasheet "zero-rate level" is +-10 dps typical (about 3 sigma)
     bias_tau_s: float = 100.0  # correlation time of the bias-instability Gauss-Markov process
     g_sensitivity_dps_per_g: float = 0.02  # sigma of each entry of the 3x3 g-sensitivity matrix (typical MEMS)
+    # sensitivity (scale) error, relative, sigma per axis and wheel; the WID car's two rim gyros differ by 0.2 %
+    scale_error_sigma: float = 0.003
 
 
 @dataclass(frozen=True)
@@ -172,14 +206,50 @@ class HeadingModel:
 
 
 @dataclass(frozen=True)
+class MountModel:
+    """Where one wheel's sensor sits: the accelerometer's distance from the axle, and the range of the angle between
+    the sensor's axle axis and the true axle (drawn per wheel and seed, uniformly; ``(x, x)`` fixes it)."""
+
+    radius_m: float
+    tilt_deg: tuple[float, float]
+
+
+# The WID car (shared/data/README.md): rim IMUs 0.153-0.154 m off the axle, tilted 2.1 and 5.2 deg; hub IMUs
+# 0.6-1.4 cm off, tilted 0.3-1.5 deg. The presets are at least that bad.
+RIM_MOUNT = MountModel(radius_m=0.15, tilt_deg=(2.0, 5.5))
+HUB_MOUNT = MountModel(radius_m=0.015, tilt_deg=(0.5, 2.0))
+
+
+@dataclass(frozen=True)
+class TyreModel:
+    """Effective rolling radius of a rear tyre (ground distance per radian of wheel rotation) against the nominal
+    radius of vehicle.toml: a fixed offset per wheel, growing with speed, shrinking under load (see the module
+    docstring). The WID car rolls on 0.292 m for its nominal 0.30 m (-2.7 %)."""
+
+    offset: float = -0.027  # mean relative offset of the effective radius at rest from the nominal
+    offset_sigma: float = 0.002  # per wheel, independent (pressure, wear): the two radii differ
+    speed_growth: float = 0.0015  # relative change at speed_ref_m_s, proportional to speed^2 (negative: shrinks)
+    speed_ref_m_s: float = 10.0
+    load_coeff: float = 0.015  # relative decrease per unit relative increase of the wheel's vertical load
+
+    @classmethod
+    def nominal(cls) -> TyreModel:
+        """Rolls exactly on the nominal radius (no offset, no speed or load change): the old, too easy, model."""
+        return cls(offset=0.0, offset_sigma=0.0, speed_growth=0.0, load_coeff=0.0)
+
+
+@dataclass(frozen=True)
 class VehicleModel:
-    """Geometry of the simulated vehicle and of its rim sensors."""
+    """Geometry of the simulated vehicle, its tyres and the mounting of its two rim sensors."""
 
     name: str = "husky"
     track_width_m: float = 0.555
-    radius_m: float = 0.1651
+    radius_m: float = 0.1651  # nominal, as written to vehicle.toml; the tyre model gives the true radius
     axle_axis: tuple[str, str] = ("+z", "-z")  # left, right
-    rim_sensor_radius_m: float = 0.08  # distance of the IMU from the axle
+    mounts: tuple[MountModel, MountModel] = (MountModel(0.08, RIM_MOUNT.tilt_deg),) * 2  # left, right
+    tyre: TyreModel = TyreModel()
+    wheelbase_m: float = 0.512  # load transfer (tyre model)
+    cg_height_m: float = 0.2
     accel_m_s2: float = 0.8
     brake_m_s2: float = 1.0
     clothoid_m: float = 1.0  # length of the curvature ramps into and out of a turn
@@ -209,7 +279,15 @@ class Turn:
     speed_m_s: float
 
 
-Segment = Stand | Straight | Turn
+@dataclass(frozen=True)
+class GnssOutage:
+    """A marker (no length): the GNSS receiver has no fix from the moment the vehicle passes here for
+    ``duration_s`` (a tunnel)."""
+
+    duration_s: float
+
+
+Segment = Stand | Straight | Turn | GnssOutage
 
 
 @dataclass(frozen=True)
@@ -236,11 +314,18 @@ CAR = VehicleModel(
     track_width_m=1.45,
     radius_m=0.30,
     axle_axis=("+y", "-x"),
-    rim_sensor_radius_m=0.18,
+    mounts=(RIM_MOUNT, RIM_MOUNT),
+    wheelbase_m=2.62,
+    cg_height_m=0.55,
     accel_m_s2=1.5,
     brake_m_s2=2.5,
     clothoid_m=4.0,
 )
+
+
+CAR_VIBRATION = VibrationModel(gyro_rad_s_per_m_s=0.005, accel_m_s2_per_m_s=0.2, resonance_hz=15.0)
+# a car body's magnetometer: the WID car's is 13-43 deg off true course (-43 deg on trial 10), and wanders
+CAR_COMPASS = HeadingModel(offset_deg=-43.0, wander_deg=5.0, wander_tau_s=60.0, white_deg=0.8)
 
 
 def _husky_loop() -> Scenario:
@@ -295,13 +380,41 @@ def _car() -> Scenario:
     )
     return Scenario(
         "car",
-        "Car-sized vehicle (track 1.45 m, radius 0.30 m) up to 8 m/s, 1.6 km, with a disturbed compass",
+        "Car-sized vehicle (track 1.45 m, radius 0.30 m) up to 8 m/s, 1.6 km, with a disturbed compass (-43 deg)",
         CAR,
         segs,
         yaw0_enu=-2.2,
-        vibration=VibrationModel(gyro_rad_s_per_m_s=0.005, accel_m_s2_per_m_s=0.2, resonance_hz=15.0),
+        vibration=CAR_VIBRATION,
         radio=RadioModel(loss_prob=0.005),
-        heading=HeadingModel(offset_deg=-12.0, wander_deg=5.0, wander_tau_s=60.0, white_deg=0.8),
+        heading=CAR_COMPASS,
+    )
+
+
+def _car_tunnel() -> Scenario:
+    segs: tuple[Segment, ...] = (
+        Stand(15.0),
+        Straight(120.0, 8.0),
+        Turn(90.0, 12.0, 4.0),
+        Straight(200.0, 8.0),
+        GnssOutage(60.0),  # the tunnel: 540 m at 8 m/s, bending on the way
+        Straight(180.0, 8.0),
+        Turn(-25.0, 250.0, 8.0),
+        Straight(250.0, 8.0),
+        Straight(300.0, 13.0),  # 47 km/h: above 11.7 m/s the axle gyro saturates, above about 9.5 the accelerometer
+        Turn(-90.0, 15.0, 4.0),
+        Straight(150.0, 7.0),
+        Stand(10.0),
+    )
+    return Scenario(
+        "car-tunnel",
+        "Car as 'car', 1.4 km: a 60 s GNSS outage while driving through a bending 540 m tunnel at 8 m/s, then 300 m "
+        "at 13 m/s where the rim gyros (2000 dps) and accelerometers (16 g) saturate",
+        CAR,
+        segs,
+        yaw0_enu=0.8,
+        vibration=CAR_VIBRATION,
+        radio=RadioModel(loss_prob=0.005),
+        heading=CAR_COMPASS,
     )
 
 
@@ -319,11 +432,11 @@ def _short() -> Scenario:
     return Scenario("short", "Husky, 29 m quick drive of about 30 s for tests", HUSKY, segs, yaw0_enu=1.0)
 
 
-SCENARIOS = {"husky-loop": _husky_loop, "car": _car, "short": _short}
+SCENARIOS = {"husky-loop": _husky_loop, "car": _car, "car-tunnel": _car_tunnel, "short": _short}
 
 
 def get_scenario(name: str) -> Scenario:
-    """The named built-in scenario (``husky-loop``, ``car``, ``short``)."""
+    """The named built-in scenario (``husky-loop``, ``car``, ``car-tunnel``, ``short``)."""
     try:
         return SCENARIOS[name]()
     except KeyError:
@@ -432,6 +545,7 @@ class Path2D:
     y: F64
     vlim: F64
     length_m: float
+    outages: list[tuple[float, float]] = field(default_factory=list)  # GnssOutage markers: (arc length, duration)
 
 
 @dataclass
@@ -449,14 +563,17 @@ class Motion:
 def build_path(
     segments: tuple[Segment, ...], clothoid_m: float, ds: float = 0.01
 ) -> tuple[Path2D, list[tuple[float, float]]]:
-    """Curvature profile over arc length, integrated to heading and position. Returns the path and the stops
-    (arc length, duration) in order, including the initial and final standstill."""
+    """Curvature profile over arc length, integrated to heading and position. Returns the path (with its GNSS
+    outage markers) and the stops (arc length, duration) in order, including the initial and final standstill."""
     pieces: list[tuple[float, float, float, float, float]] = []  # (s0, length, kappa_max, ramp, speed)
     stops: list[tuple[float, float]] = []
+    outages: list[tuple[float, float]] = []
     s0 = 0.0
     for seg in segments:
         if isinstance(seg, Stand):
             stops.append((s0, seg.duration_s))
+        elif isinstance(seg, GnssOutage):
+            outages.append((s0, seg.duration_s))
         elif isinstance(seg, Straight):
             pieces.append((s0, seg.length_m, 0.0, 0.0, seg.speed_m_s))
             s0 += seg.length_m
@@ -487,7 +604,7 @@ def build_path(
     x = np.concatenate(([0.0], np.cumsum(np.cos(psi_mid) * dsv)))
     y = np.concatenate(([0.0], np.cumsum(np.sin(psi_mid) * dsv)))
     dkappa = np.gradient(kappa, s)
-    return Path2D(s, kappa, dkappa, psi, x, y, vlim, total), stops
+    return Path2D(s, kappa, dkappa, psi, x, y, vlim, total, outages), stops
 
 
 def _leg_speed(s: F64, vlim: F64, accel: float, brake: float) -> F64:
@@ -612,13 +729,30 @@ def body_to_sensor(v_body: F64, axle_axis: str) -> F64:
     return out
 
 
+def tilt_matrix(tilt_rad: float, azimuth_rad: float) -> F64:
+    """Rotation R of a sensor tilted by ``tilt_rad`` about the in-plane axis u = (cos azimuth, sin azimuth, 0) of the
+    wheel-body frame: the columns of R are the sensor's nominal axes (b1', b2', b3') in body coordinates, so a body
+    vector v reads ``v @ R`` (= R^T v) in them. b3' is off the axle by ``tilt_rad``."""
+    u = np.array([math.cos(azimuth_rad), math.sin(azimuth_rad), 0.0])
+    ux = np.array([[0.0, -u[2], u[1]], [u[2], 0.0, -u[0]], [-u[1], u[0], 0.0]])
+    c, s = math.cos(tilt_rad), math.sin(tilt_rad)
+    return c * np.eye(3) + s * ux + (1.0 - c) * np.outer(u, u)
+
+
+def effective_radius(r_static_m: float, vehicle: VehicleModel, side: int, v_wheel: F64, a_long: F64, a_lat: F64) -> F64:
+    """Effective rolling radius of a rear tyre (side -1 left, +1 right) at wheel speed ``v_wheel``, vehicle
+    longitudinal and lateral (left positive) acceleration: r_static (1 + growth (v / v_ref)^2 - k_load dL), with the
+    wheel's relative load change dL = 2 h (a_long / wheelbase + side a_lat / track) / g (rear axle, half the mass)."""
+    tyre = vehicle.tyre
+    d_load = 2.0 * vehicle.cg_height_m * (a_long / vehicle.wheelbase_m + side * a_lat / vehicle.track_width_m) / G_M_S2
+    return r_static_m * (1.0 + tyre.speed_growth * (v_wheel / tyre.speed_ref_m_s) ** 2 - tyre.load_coeff * d_load)
+
+
 def rim_kinematics(
-    wz: F64, dwz: F64, s_w: F64, v_w: F64, a_w: F64, radius_m: float, r_sensor_m: float, phi0: float
+    wz: F64, dwz: F64, v_w: F64, a_w: F64, spin: F64, dspin: F64, phi: F64, r_sensor_m: float
 ) -> tuple[F64, F64]:
-    """Ideal gyro (rad/s) and specific force (m/s^2) of a rim sensor in the wheel-body frame (b1, b2, b3 = axle)."""
-    spin = v_w / radius_m
-    dspin = a_w / radius_m
-    phi = phi0 + s_w / radius_m
+    """Ideal gyro (rad/s) and specific force (m/s^2) of a rim sensor in the wheel-body frame (b1, b2, b3 = axle):
+    vehicle yaw rate and its rate, wheel-centre speed and acceleration, wheel spin, its rate and the wheel angle."""
     c, sn = np.cos(phi), np.sin(phi)
     n = len(wz)
     # body axes in the vehicle frame: b1 = (sin phi, 0, cos phi), b2 = (cos phi, 0, -sin phi), b3 = e_y
@@ -648,7 +782,7 @@ class SimulatedWheel:
     t_true: F64  # true sample times (drive clock)
     gyro_rad_s: F64  # (M, 3) measured, quantised
     accel_m_s2: F64  # (M, 3) measured, quantised
-    gyro_true_rad_s: F64 | None  # (M, 3) kinematic, noise free
+    gyro_true_rad_s: F64 | None  # (M, 3) kinematic (tilt included), noise free, before the scale error
     gyro_bias_rad_s: F64 | None  # (M, 3) total bias (turn-on, random walk, instability, g-sensitivity)
     pkt_first: npt.NDArray[np.int64]  # first sample index of each packet
     pkt_n: npt.NDArray[np.int64]  # samples in each packet (4, the last may be fewer)
@@ -661,11 +795,31 @@ class SimulatedWheel:
     clock_offset_us: float  # node micros() at drive t = 0 (mod 2^32)
     clock_drift_ppm: float
     battery_mv: F64  # at each status packet
+    # the true values of the sensor's errors and mounting (written to truth.json)
+    gyro_scale_error: F64  # (3,) relative sensitivity error per sensor axis
+    gyro_turn_on_bias_rad_s: F64  # (3,)
+    accel_turn_on_bias_m_s2: F64  # (3,)
+    tilt_rad: float  # angle between the sensor's axle axis and the true axle
+    tilt_azimuth_rad: float  # in-plane axis of the tilt (`tilt_matrix`)
+    mount_radius_m: float  # the accelerometer's distance from the axle
+    mount_phase_rad: float  # wheel angle of the sensor at drive t = 0
+    radius_static_m: float  # effective rolling radius at rest (nominal x (1 + offset))
+    radius_mean_m: float  # wheel distance / wheel angle over the drive: what a radius calibration should find
+    gyro_saturated: int  # samples with a gyro axis at the int16 limit
+    accel_saturated: int
+    radius_eff_m: F64 | None  # (M,) effective rolling radius per sample
+    accel_true_m_s2: F64 | None  # (M, 3) kinematic specific force (tilt included), noise free
 
     def node_us(self, t: F64) -> npt.NDArray[np.uint32]:
         """The node's micros() at drive times ``t`` (wrapping u32)."""
         us = self.clock_offset_us + np.asarray(t) * (1.0 + self.clock_drift_ppm * 1e-6) * 1e6
         return (np.floor(us).astype(np.int64) & 0xFFFFFFFF).astype(np.uint32)
+
+    def axle_in_sensor(self) -> F64:
+        """The true axle (unit, forward rolling positive) in sensor axes: what the noise-free gyro reads per rad/s of
+        wheel spin. Its axle-axis component is cos(tilt), the rest the tilt leak."""
+        leak_body = tilt_matrix(self.tilt_rad, self.tilt_azimuth_rad)[2]  # R^T e3
+        return body_to_sensor(leak_body[None, :], self.axle_axis)[0]
 
 
 @dataclass
@@ -739,6 +893,24 @@ class SimulatedDrive:
             "v_right": np.interp(t, self.truth_t, self.truth_v_right),
         }
 
+    def as_drive(self, gps_speed: bool = True) -> Drive:
+        """The drive as `interchange` data in memory, as `write_drive` then `interchange.read_drive` would give it
+        (fix-0 epochs dropped, Doppler course empty below 0.5 m/s) without the CSV round trip and its rounding."""
+        ok = self.gps_fix != 0
+        speed = self.gps_speed_m_s[ok] if gps_speed else None
+        course = np.where(self.gps_speed_m_s >= 0.5, self.gps_course_deg, np.nan)[ok] if gps_speed else None
+        return Drive(
+            path=Path(f"sim-{self.scenario}-{self.seed}"),
+            vehicle=self.vehicle,
+            imu=ImuData(self.imu.t, self.imu.wheel, self.imu.gyro_rad_s, self.imu.accel_m_s2),
+            gps=GpsData(self.gps_t[ok], self.gps_lat[ok], self.gps_lon[ok], self.gps_alt[ok], self.gps_fix[ok],
+                        self.gps_hdop[ok], source="sim", rows_no_fix=int((~ok).sum()), speed_m_s=speed,
+                        course_deg=course),
+            heading=HeadingData(self.heading_t, self.heading_yaw_enu, source="sim"),
+            truth=TruthData(self.truth_t, self.truth_x, self.truth_y, self.truth_yaw, self.truth_v_left,
+                            self.truth_v_right),
+        )
+
 
 def utm_epsg_for(lat: float, lon: float) -> tuple[int, str]:
     """EPSG code and name ('45N') of the standard UTM zone of a point."""
@@ -747,9 +919,12 @@ def utm_epsg_for(lat: float, lon: float) -> tuple[int, str]:
     return (32600 if north else 32700) + zone, f"{zone}{'N' if north else 'S'}"
 
 
-def _quantise(x: F64, lsb: float) -> F64:
-    counts = np.clip(np.rint(x / lsb), -32768, 32767)
-    return counts * lsb
+def _quantise(x: F64, lsb: float) -> tuple[F64, npt.NDArray[np.bool_]]:
+    """Quantised to ``lsb`` and saturated at the int16 register (-32768 .. 32767 counts); and which rows (samples)
+    hit the limit on any axis."""
+    raw = np.rint(x / lsb)
+    counts = np.clip(raw, -32768, 32767)
+    return counts * lsb, np.any((raw >= 32767) | (raw <= -32768), axis=1)
 
 
 def _simulate_wheel(
@@ -771,21 +946,46 @@ def _simulate_wheel(
     m = math.floor((duration_s - t_first) / period) + 1
     t_true: F64 = t_first + np.arange(m, dtype=np.float64) * period
 
+    # ---- the wheel's rotation, on the motion's 1 ms grid: effective rolling radius, spin, its rate, wheel angle
+    mount = veh.mounts[side_index]
+    rng_m = _rng(seed, f"{name}/mount")
+    phi0 = rng_m.uniform(0, 2 * math.pi)
+    tilt = rng_m.uniform(*mount.tilt_deg) * DEG
+    tilt_azimuth = rng_m.uniform(0, 2 * math.pi)
+    tyre = veh.tyre
+    r_static = veh.radius_m * (1.0 + tyre.offset + tyre.offset_sigma * _rng(seed, f"{name}/tyre").standard_normal())
+    mo = kin.motion
+    km = kin.at(mo.t)
+    wm = kin.wheel(km, side)
+    radius_grid = effective_radius(r_static, veh, side, wm["v"], km["a"], km["v"] * km["wz"])
+    spin_grid = wm["v"] / radius_grid
+    phi_grid = phi0 + np.concatenate(([0.0], np.cumsum(0.5 * (spin_grid[1:] + spin_grid[:-1]) * mo.dt_s)))
+    dspin_grid = np.gradient(spin_grid, mo.dt_s)
+    radius_mean = float((wm["s"][-1] - wm["s"][0]) / max(phi_grid[-1] - phi0, 1e-12))
+    del km, wm
+
     k = kin.at(t_true)
     w = kin.wheel(k, side)
-    phi0 = _rng(seed, f"{name}/mount").uniform(0, 2 * math.pi)
+    spin = np.interp(t_true, mo.t, spin_grid)
+    dspin = np.interp(t_true, mo.t, dspin_grid)
+    phi = np.interp(t_true, mo.t, phi_grid)
+    radius_eff = np.interp(t_true, mo.t, radius_grid) if keep_components else None
+    del spin_grid, dspin_grid, phi_grid, radius_grid
     gyro_body = np.empty((m, 3))
     f_body = np.empty((m, 3))
     for i in range(0, m, 200_000):  # in blocks: the rigid-body terms need a dozen (n, 3) temporaries
         sl = slice(i, i + 200_000)
         gyro_body[sl], f_body[sl] = rim_kinematics(
-            k["wz"][sl], k["dwz"][sl], w["s"][sl], w["v"][sl], w["a"][sl], veh.radius_m, veh.rim_sensor_radius_m, phi0
+            k["wz"][sl], k["dwz"][sl], w["v"][sl], w["a"][sl], spin[sl], dspin[sl], phi[sl], mount.radius_m
         )
+    # the sensor's axes are tilted off the wheel-body frame (gyro and accelerometer alike: one chip)
+    rot = tilt_matrix(tilt, tilt_azimuth)
     axle = veh.axle_axis[side_index]
-    gyro_true = body_to_sensor(gyro_body, axle)
-    f_true = body_to_sensor(f_body, axle)
+    gyro_true = body_to_sensor(gyro_body @ rot, axle)
+    f_true = body_to_sensor(f_body @ rot, axle)
+    del gyro_body, f_body
 
-    # ---- gyro errors (paper eq. 1 extended: omega + b(t) + eps)
+    # ---- gyro errors (paper eq. 1 extended: (1 + scale) omega + b(t) + eps)
     gm = sc.gyro
     noise = gyro_noise_numbers(gm.preset, rate_hz)
     rng_b = _rng(seed, f"{name}/gyro-bias")
@@ -800,6 +1000,7 @@ def _simulate_wheel(
     bias = bias0 + np.stack([np.interp(t_true, t_grid, slow[:, i]) for i in range(3)], axis=1)
     gsens = gm.g_sensitivity_dps_per_g * DEG / G_M_S2 * rng_b.standard_normal((3, 3))  # (rad/s) per (m/s^2)
     bias += f_true @ gsens.T
+    scale = gm.scale_error_sigma * _rng(seed, f"{name}/gyro-scale").standard_normal(3)
     rng_n = _rng(seed, f"{name}/gyro-noise")
     white = math.sqrt(noise.white_variance_rad2_s2) * rng_n.standard_normal((m, 3))
     vib = sc.vibration
@@ -809,7 +1010,8 @@ def _simulate_wheel(
     k_ax, _ = axis_index(axle)
     vib_gyro[:, k_ax] *= vib.gyro_axle_factor
     lsb_g = GYRO_SENSITIVITY_MDPS[gm.full_scale_dps] * 1e-3 * DEG
-    gyro = _quantise(gyro_true + bias + white + vib_gyro, lsb_g)
+    gyro, gyro_sat = _quantise((1.0 + scale) * (gyro_true + vib_gyro) + bias + white, lsb_g)
+    del white, vib_gyro
 
     # ---- accelerometer
     am = sc.accel
@@ -819,7 +1021,8 @@ def _simulate_wheel(
     a_white = am.noise_density_ug_rthz * 1e-6 * G_M_S2 * math.sqrt(odr) * rng_a.standard_normal((m, 3))
     a_vib = shape[:, 3:] * (vib.accel_m_s2_per_m_s * speed)[:, None]
     lsb_a = ACCEL_SENSITIVITY_MG[am.full_scale_g] * 1e-3 * G_M_S2
-    accel = _quantise(f_true + a_bias + a_white + a_vib, lsb_a)
+    accel, accel_sat = _quantise(f_true + a_bias + a_white + a_vib, lsb_a)
+    del a_white, a_vib, shape
 
     # ---- packets and radio
     n_pkt = (m + SAMPLES_PER_PACKET - 1) // SAMPLES_PER_PACKET
@@ -870,6 +1073,19 @@ def _simulate_wheel(
         clock_offset_us=offset_us,
         clock_drift_ppm=drift,
         battery_mv=battery,
+        gyro_scale_error=scale,
+        gyro_turn_on_bias_rad_s=bias0,
+        accel_turn_on_bias_m_s2=a_bias,
+        tilt_rad=tilt,
+        tilt_azimuth_rad=tilt_azimuth,
+        mount_radius_m=mount.radius_m,
+        mount_phase_rad=phi0,
+        radius_static_m=r_static,
+        radius_mean_m=radius_mean,
+        gyro_saturated=int(gyro_sat.sum()),
+        accel_saturated=int(accel_sat.sum()),
+        radius_eff_m=radius_eff,
+        accel_true_m_s2=f_true if keep_components else None,
     )
 
 
@@ -997,6 +1213,13 @@ def simulate(
     outage_len = (max(1, int(gm.outage_s[0] * gm.rate_hz)), max(1, int(gm.outage_s[1] * gm.rate_hz)))
     no_fix = _episodes(rng_g, ng, gm.outage_rate_hz * duration, outage_len)
     no_fix[: int(gm.rate_hz)] = False
+    # the scenario's tunnels (GnssOutage markers): from when the vehicle drives past the marker, for its duration
+    tunnels: list[list[float]] = []
+    for s_mark, length_s in path.outages:
+        i = min(int(np.searchsorted(motion.s, s_mark, side="right")), len(motion.t) - 1)
+        t_in = float(motion.t[i])
+        no_fix[(gps_t >= t_in) & (gps_t < t_in + length_s)] = True
+        tunnels.append([t_in, t_in + length_s])
     outlier &= ~no_fix
     to_ll = pyproj.Transformer.from_crs(f"EPSG:{epsg}", "EPSG:4326", always_xy=True)
     lon, lat = to_ll.transform(gx + err[:, 0], gy + err[:, 1])
@@ -1060,6 +1283,7 @@ def simulate(
             "gps": dataclasses.asdict(sc.gps),
             "heading": dataclasses.asdict(sc.heading),
         },
+        # per wheel: the true value of every error the product has to find (sensor axes x, y, z for vectors)
         "wheels": {
             ws.name: {
                 "odr_hz": ws.odr_hz,
@@ -1067,11 +1291,29 @@ def simulate(
                 "packets": len(ws.pkt_first),
                 "packets_lost": int(ws.pkt_lost.sum()),
                 "clock_drift_ppm": ws.clock_drift_ppm,
-                "turn_on_bias_rad_s": (ws.gyro_bias_rad_s[0].tolist() if ws.gyro_bias_rad_s is not None else None),
+                "gyro_turn_on_bias_rad_s": ws.gyro_turn_on_bias_rad_s.tolist(),
+                "gyro_scale_error": ws.gyro_scale_error.tolist(),
+                "accel_turn_on_bias_m_s2": ws.accel_turn_on_bias_m_s2.tolist(),
+                "axle_tilt_deg": math.degrees(ws.tilt_rad),
+                "axle_tilt_azimuth_deg": math.degrees(ws.tilt_azimuth_rad),
+                "axle_in_sensor": ws.axle_in_sensor().tolist(),
+                "mount_radius_m": ws.mount_radius_m,
+                "mount_phase_deg": math.degrees(ws.mount_phase_rad),
+                "radius_nominal_m": veh.radius_m,
+                "radius_static_m": ws.radius_static_m,
+                "radius_offset": ws.radius_static_m / veh.radius_m - 1.0,
+                "radius_mean_m": ws.radius_mean_m,
+                "gyro_saturated_samples": ws.gyro_saturated,
+                "accel_saturated_samples": ws.accel_saturated,
             }
             for ws in wheels
         },
-        "gps": {"fixes": int(ng), "no_fix": int(no_fix.sum()), "outliers": int(outlier.sum())},
+        "gps": {
+            "fixes": int(ng),
+            "no_fix": int(no_fix.sum()),
+            "outliers": int(outlier.sum()),
+            "tunnels_s": tunnels,  # [start, end) of each scenario GNSS outage, drive time
+        },
     }
     return SimulatedDrive(
         scenario=sc.name,
@@ -1121,9 +1363,10 @@ def _write_rows(path: Path, header: str, fmt: str, columns: list[F64]) -> None:
         fh.write("".join([fmt % tuple(r) for r in rows]))
 
 
-def write_drive(drive: SimulatedDrive, out_dir: str | Path) -> Path:
+def write_drive(drive: SimulatedDrive, out_dir: str | Path, gps_speed: bool = True) -> Path:
     """Write the drive in the interchange layout (imu.csv, gps.csv, heading.csv, vehicle.toml) plus truth.csv and
-    truth.json (settings and counts). Returns the folder."""
+    truth.json (settings and counts); gps.csv with the receiver's Doppler speed and course unless not
+    ``gps_speed`` (a receiver that gives positions only). Returns the folder."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     imu = drive.imu
@@ -1137,21 +1380,26 @@ def write_drive(drive: SimulatedDrive, out_dir: str | Path) -> Path:
             fh.write("".join([fmts[w] % tuple(r) for w, r in zip(imu.wheel[sl].tolist(), rows)]))
 
     with (out / "gps.csv").open("w") as fh:
-        fh.write("t,lat,lon,alt,fix,hdop\n")
+        # interchange.md: the optional Doppler columns speed_m_s, course_deg (course empty below 0.5 m/s)
+        fh.write("t,lat,lon,alt,fix,hdop" + (",speed_m_s,course_deg\n" if gps_speed else "\n"))
         lines = []
-        for t, la, lo, al, fx, hd in zip(
+        for t, la, lo, al, fx, hd, sp, co in zip(
             drive.gps_t.tolist(),
             drive.gps_lat.tolist(),
             drive.gps_lon.tolist(),
             drive.gps_alt.tolist(),
             drive.gps_fix.tolist(),
             drive.gps_hdop.tolist(),
+            drive.gps_speed_m_s.tolist(),
+            drive.gps_course_deg.tolist(),
+            strict=True,
         ):
+            doppler = (f",{sp:.3f}," + (f"{co:.2f}" if sp >= 0.5 else "")) if gps_speed else ""
             if fx:
-                lines.append(f"{t:.3f},{la:.9f},{lo:.9f},{al:.2f},{fx},{hd:.1f}\n")
+                lines.append(f"{t:.3f},{la:.9f},{lo:.9f},{al:.2f},{fx},{hd:.1f}{doppler}\n")
             else:
                 # no fix: loggers write 0,0 (Null Island) and HDOP 99.99; the row must be ignored
-                lines.append(f"{t:.3f},0.000000000,0.000000000,0.00,0,99.99\n")
+                lines.append(f"{t:.3f},0.000000000,0.000000000,0.00,0,99.99" + (",," if gps_speed else "") + "\n")
         fh.write("".join(lines))
     _write_rows(out / "heading.csv", "t,yaw", "%.3f,%.6f\n", [drive.heading_t, drive.heading_yaw_enu])
     _write_rows(
