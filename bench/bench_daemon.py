@@ -22,6 +22,12 @@ cost by themselves, and "pty read only": pyserial opens the port, a select and a
 back to back: the most serial reads); "nodes out of step" shifts node 1 by 0.43 of a packet period, as two
 free-running nodes usually are.
 
+"daemon, accelerometer" runs the same writer with the wheel nodes' default firmware-2 stream (docs/protocol.md):
+GYRO_ACCEL packets of 3 gyro samples and the accelerometer sample of the first (1107 frames/s instead of 830, the
+accelerometer at 553 Hz per wheel: gravity turning in the wheel plane at the gyro's axle rate), so the daemon also
+runs the in-plane yaw estimator ([odometry] yaw_source = "auto"). Its CPU beside the gyro-only daemon's, round by
+round, is the issue's "+1 point of a core at most".
+
 CPU: user + system time of the daemon process (all its threads) over the measurement window, in percent of one
 core, and by thread (named at the OS level). The machine's speed drifts by tens of percent over minutes (a shared
 VM), so the set-ups take turns in rounds and the median per set-up is reported, with the ratio of the daemon to
@@ -103,6 +109,40 @@ while True:
 """
 
 
+def accel_writer_main(argv: list[str]) -> int:
+    """The feeder's writer with GYRO_ACCEL packets: 3 gyro samples a packet and, on the first, the accelerometer
+    of a rim sensor whose wheel turns at the gyro's axle (z) rate (gravity turning in the x-y plane, 9.81 m/s^2,
+    plus 0.05 m/s^2 of noise). The feeder itself is unchanged: its encoder and packet size are swapped here."""
+    import test_daemon_feed as feed
+
+    from inertial_gateway import speedcore
+
+    real_encoder = speedcore.FrameEncoder
+    rng = np.random.default_rng(7)
+
+    class GyroAccelEncoder:
+        def __init__(self, node: int, **kw: Any) -> None:
+            self._enc = real_encoder(node, **kw)
+            self._phase = float(rng.uniform(0.0, 2.0 * np.pi))
+
+        @property
+        def seq(self) -> int:
+            return int(self._enc.seq)
+
+        def encode(self, t_node_us: int, rx_t_us: int, gyro: np.ndarray, accel: Any = None) -> bytes:
+            g = np.asarray(gyro, dtype=float)
+            a = 9.80665 * np.array([np.cos(self._phase), np.sin(self._phase), 0.0]) + rng.normal(0.0, 0.05, 3)
+            self._phase -= float(g[:, 2].sum()) / feed.ODR_HZ  # gravity turns against the wheel in its frame
+            return self._enc.encode_gyro_accel(t_node_us, rx_t_us, g, a)
+
+        def encode_status(self, *args: Any, **kw: Any) -> bytes:
+            return self._enc.encode_status(*args, **kw)
+
+    feed.SAMPLES_PER_PACKET = int(speedcore.PROTOCOL_TABLES["MAX_GYRO_ACCEL_SAMPLES"])
+    speedcore.FrameEncoder = GyroAccelEncoder  # type: ignore[misc,assignment]
+    return feed.writer_main(argv)
+
+
 def _config(tmp: Path, port: int, wheels: Path, gps: Path, record: bool, express: bool, batch_s: float) -> Path:
     cfg = tmp / "gateway.toml"
     cfg.write_text(
@@ -177,7 +217,12 @@ def _thread_cpu_s(pid: int) -> dict[str, float]:
 
 
 def run_once(
-    args: argparse.Namespace, relay: bool, batch_s: float = 0.0, node_phase: float = 0.0, read_only: bool = False
+    args: argparse.Namespace,
+    relay: bool,
+    batch_s: float = 0.0,
+    node_phase: float = 0.0,
+    read_only: bool = False,
+    accel: bool = False,
 ) -> dict[str, Any]:
     env = {**os.environ, "RUST_LOG": "error"}
     with tempfile.TemporaryDirectory(prefix="bench-daemon-") as tmp_s:
@@ -187,10 +232,11 @@ def run_once(
         frames_log, sub_out = tmp / "frames.jsonl", tmp / "sub.jsonl"
         started: list[subprocess.Popen[Any]] = []
         try:
+            writer = [str(Path(__file__).resolve()), "--accel-writer"] if accel else [str(FEED)]
             feeder = subprocess.Popen(
                 [
                     sys.executable,
-                    str(FEED),
+                    *writer,
                     "writer",
                     "--wheels-link",
                     str(wheels),
@@ -311,6 +357,8 @@ def _merge(runs: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def main() -> int:
+    if sys.argv[1:2] == ["--accel-writer"]:
+        return accel_writer_main(sys.argv[3:])  # argv: --accel-writer writer ARGS...
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=12.0, help="measurement window per round, s")
     ap.add_argument("--rounds", type=int, default=3, help="rounds; each runs every set-up once, in turn")
@@ -320,8 +368,13 @@ def main() -> int:
     ap.add_argument("--skip-relay", action="store_true", help="do not measure the relay and read-only floors")
     ap.add_argument("--skip-batch", action="store_true", help="do not measure [zenoh] publish_batch_s = 0.01")
     ap.add_argument("--skip-phase", action="store_true", help="do not measure the nodes out of step")
+    ap.add_argument("--skip-accel", action="store_true", help="do not measure the accelerometer (GYRO_ACCEL) stream")
+    ap.add_argument("--only", default="", help="set-up names to run, separated by ';' (e.g. 'daemon;daemon, accelerometer')")
     args, _ = ap.parse_known_args()
     setups: dict[str, dict[str, Any]] = {"daemon": {"relay": False}}
+    if not args.skip_accel:
+        # the wheel nodes' default stream since firmware 2: the accelerometer at 553 Hz per wheel beside the gyro
+        setups["daemon, accelerometer"] = {"relay": False, "accel": True}
     if not args.skip_phase:
         # two free-running nodes are usually not in step (their clocks drift apart by tens of ppm)
         setups["daemon, nodes out of step"] = {"relay": False, "node_phase": 0.43}
@@ -330,6 +383,9 @@ def main() -> int:
     if not args.skip_relay:
         setups["bare relay (floor)"] = {"relay": True}
         setups["pty read only (floor)"] = {"relay": False, "read_only": True}
+    if args.only:
+        wanted = {w.strip() for w in args.only.split(";") if w.strip()}
+        setups = {name: kw for name, kw in setups.items() if name in wanted}
     # the machine's speed drifts by tens of % over minutes (a shared VM): the set-ups take turns, round by round,
     # and the CPU reported is the median over the rounds
     runs: dict[str, list[dict[str, Any]]] = {name: [] for name in setups}
@@ -339,7 +395,8 @@ def main() -> int:
     results = {name: _merge(r) for name, r in runs.items()}
     load = os.getloadavg()
     print(
-        f"2 wheels x 1660 Hz (830 frames/s) + GPS 5 Hz, {args.rounds} rounds of {args.duration:.0f} s, recording "
+        f"2 wheels x 1660 Hz (830 frames/s; with the accelerometer 1107) + GPS 5 Hz, {args.rounds} rounds of "
+        f"{args.duration:.0f} s, recording "
         f"{'on' if args.record else 'off'}, express {'on' if args.express else 'off'}; load average "
         f"{load[0]:.2f} on {os.cpu_count()} cores (other work on the machine shows in the tails)"
     )
@@ -365,7 +422,19 @@ def main() -> int:
         if r["threads"]:
             busy = sorted(((v, k) for k, v in r["threads"].items() if v >= 0.05), reverse=True)
             print(f"  {name}: CPU by thread, %: " + ", ".join(f"{k} {v:.1f}" for v, k in busy))
+    if "daemon" not in results:
+        return 0
     d = results["daemon"]
+    acc = results.get("daemon, accelerometer")
+    if acc is not None:
+        # paired by round (the same machine speed): the issue's target is at most +1 point of a core
+        extra = [a - b for a, b in zip(acc["cpus"], d["cpus"], strict=True)]
+        med = float(np.median(extra))
+        print(
+            f"accelerometer stream (GYRO_ACCEL, 1107 frames/s, in-plane yaw on) - gyro-only stream (830 frames/s): "
+            f"{med:+.2f} points of a core (per round: {', '.join(f'{x:+.2f}' for x in extra)}); target <= +1: "
+            f"{'met' if med <= 1.0 else 'NOT met'}"
+        )
     p99, cpu = pct(d["lat"] * 1e3, 99), d["cpu"]
     print(
         f"targets (daemon): p99 < 2 ms: {'met' if p99 < 2.0 else 'NOT met'} ({p99:.3f} ms); "

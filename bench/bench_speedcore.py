@@ -7,24 +7,29 @@
   (same regressor as ours).
 - Decoder: FrameDecoder on a serial stream built with FrameEncoder (two wheel nodes, 4 samples per packet).
 
-Timings: time.perf_counter, best of a few repeats; the slow pure-Python alternatives run on a prefix of the data
-and are reported per sample. Ours twice: one call on the whole stream (it then returns two fresh 16 MB arrays,
-and on a loaded VM the page faults of touching them can cost more than the loop), and in 16384-sample chunks as the
-pipeline feeds it (buffers reused by the allocator). Memory: each method again in a fresh process, the peak RSS
-(VmHWM, reset through /proc/self/clear_refs once the data is loaded) above the RSS at that point; this counts
-Rust allocations too, which tracemalloc would not.
+Each method is timed twice. Fresh: one call in a new interpreter (the data made and the modules imported
+first), as a user meets it: the output arrays are new memory, so the call pays its page faults; the median of
+FRESH_RUNS processes. Warm: the best of a few repeated calls in this process, after the allocator has memory to
+reuse. Ours as one call on the whole stream (new arrays; and into arrays the caller passes with ``out=``, reused
+when warm) and in 16384-sample chunks as the pipeline feeds it. The physical limit, measured in the same run:
+numpy moving the bytes the rate filters move (read z, write two float64 columns: 24 B per sample) into a new and
+into a reused (2, N) array. The slow pure-Python alternatives run on a prefix of the data and are reported per
+sample. Memory: in the same fresh processes, the peak RSS (VmHWM, reset through /proc/self/clear_refs once the
+data is loaded) above the RSS at that point; this counts Rust allocations too, which tracemalloc would not.
+The issue-16 target, printed as target vs measured: fresh KalmanRate.process >= 2 x fresh lfilter on 2 M samples.
 Run: .venv/bin/python bench/bench_speedcore.py
 """
 
 from __future__ import annotations
 
 import ctypes
-import functools
 import math
+import statistics
 import subprocess
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -64,29 +69,70 @@ def ours_rls(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return sc.RlsRate(0.99, BIAS).process(z)
 
 
+Call = Callable[[], object]
 CHUNK = 16384
 
 
-def ours_kf_chunked(z: np.ndarray) -> object:
+def setup_ours_kf(z: np.ndarray) -> Call:
     kf, *_ = kf_model()
-    return [kf.process(z[i : i + CHUNK]) for i in range(0, len(z), CHUNK)]
+    return lambda: kf.process(z)
 
 
-def ours_rls_chunked(z: np.ndarray) -> object:
+def setup_ours_kf_out(z: np.ndarray) -> Call:
+    kf, *_ = kf_model()
+    out = np.empty((2, len(z)))  # the caller's arrays (untouched until the first call)
+    return lambda: kf.process(z, out=(out[0], out[1]))
+
+
+def setup_ours_kf_chunked(z: np.ndarray) -> Call:
+    kf, *_ = kf_model()
+    return lambda: [kf.process(z[i : i + CHUNK]) for i in range(0, len(z), CHUNK)]
+
+
+def setup_ours_rls(z: np.ndarray) -> Call:
     rls = sc.RlsRate(0.99, BIAS)
-    return [rls.process(z[i : i + CHUNK]) for i in range(0, len(z), CHUNK)]
+    return lambda: rls.process(z)
 
 
-def scipy_lfilter_kf(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def setup_ours_rls_out(z: np.ndarray) -> Call:
+    rls = sc.RlsRate(0.99, BIAS)
+    out = np.empty((2, len(z)))
+    return lambda: rls.process(z, out=(out[0], out[1]))
+
+
+def setup_ours_rls_chunked(z: np.ndarray) -> Call:
+    rls = sc.RlsRate(0.99, BIAS)
+    return lambda: [rls.process(z[i : i + CHUNK]) for i in range(0, len(z), CHUNK)]
+
+
+def lfilter_kf_coefficients() -> tuple[list[float], list[float], list[float], float, float, float]:
     """The same steady-state filter: s = omega + b is a first-order low-pass; omega, b follow from s."""
-    import scipy.signal
-
     _, _, _, _, (k1, k2) = kf_model()
     lam = k1 + k2
     pole = math.exp(-lam)
-    s, _ = scipy.signal.lfilter([1 - pole], [1, -pole], z, zi=[pole * BIAS])
     y2 = (k2 * 0.0 - k1 * BIAS) / lam  # the unobservable coordinate, constant
-    return k1 / lam * s + y2, k2 / lam * s - y2
+    return [1 - pole], [1, -pole], [pole * BIAS], k1 / lam, k2 / lam, y2
+
+
+def setup_lfilter_kf(z: np.ndarray) -> Call:
+    import scipy.signal  # noqa: F401  (imported outside the timed call)
+
+    b, a, zi, c1, c2, y2 = lfilter_kf_coefficients()
+
+    return lambda: lfilter_kf(z, b, a, zi, c1, c2, y2)
+
+
+def lfilter_kf(
+    z: np.ndarray, b: list[float], a: list[float], zi: list[float], c1: float, c2: float, y2: float
+) -> tuple[np.ndarray, np.ndarray]:
+    import scipy.signal
+
+    s, _ = scipy.signal.lfilter(b, a, z, zi=zi)
+    return c1 * s + y2, c2 * s - y2
+
+
+def scipy_lfilter_kf(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return lfilter_kf(z, *lfilter_kf_coefficients())
 
 
 def filterpy_kf(z: np.ndarray) -> np.ndarray:
@@ -141,6 +187,27 @@ def numpy_loop_rls(z: np.ndarray) -> np.ndarray:
     return out
 
 
+_WHEEL: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
+def rolling_wheel(z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A rim sensor's 3-axis gyro and accelerometer for the axle rate ``z`` (+z axle): a 0.05 rad/s yaw rate and
+    gravity turning in the in-plane axes with the wheel angle, 2 m/s^2 of noise (built once per length)."""
+    if len(z) not in _WHEEL:
+        t = np.arange(len(z)) / FS
+        phi = np.cumsum(z) / FS
+        rng = np.random.default_rng(2)
+        gyro = np.column_stack([0.05 * np.cos(phi), -0.05 * np.sin(phi), z])
+        accel = np.column_stack([9.81 * np.sin(phi), 9.81 * np.cos(phi), np.zeros_like(z)])
+        _WHEEL[len(z)] = (t, gyro, accel + 2.0 * rng.standard_normal(accel.shape))
+    return _WHEEL[len(z)]
+
+
+def setup_ours_inplane(z: np.ndarray) -> Call:
+    t, gyro, accel = rolling_wheel(z)  # the inputs are data, not the method's time or memory
+    return lambda: sc.InPlaneYaw("+z").process(t, gyro, accel)
+
+
 def make_stream(n: int = N_DECODE) -> bytes:
     rng = np.random.default_rng(1)
     encs = [sc.FrameEncoder(0), sc.FrameEncoder(1)]
@@ -162,17 +229,48 @@ def ours_decoder(stream: bytes) -> int:
     return n
 
 
-FILTERS: dict[str, tuple[str, Callable[[np.ndarray], object], int]] = {
-    "ours_kf": ("speedcore KalmanRate.process (eqs. 9-12), one call", ours_kf, N),
-    "ours_kf_chunks": ("speedcore KalmanRate.process, 16384-sample chunks", ours_kf_chunked, N),
-    "lfilter_kf": ("scipy.signal.lfilter, same steady-state KF", scipy_lfilter_kf, N),
-    "python_kf": ("plain Python loop, same 2x2 recurrence", python_loop_kf, N_SLOW * 10),
-    "filterpy_kf": ("filterpy KalmanFilter, same model", filterpy_kf, N_SLOW),
-    "ours_rls": ("speedcore RlsRate.process (eqs. 13-14), one call", ours_rls, N),
-    "ours_rls_chunks": ("speedcore RlsRate.process, 16384-sample chunks", ours_rls_chunked, N),
-    "numpy_rls": ("plain numpy loop of eqs. 13-14", numpy_loop_rls, N_SLOW),
-    "padasip_rls": ("padasip FilterRLS, same regressor", padasip_rls, N_SLOW),
+def setup_limit(fresh_output: bool) -> Callable[[np.ndarray], Call]:
+    """numpy moving the bytes a rate filter moves: z read, two float64 columns written (into a new (2, N) array,
+    or into one already written)."""
+
+    def setup(z: np.ndarray) -> Call:
+        def run() -> np.ndarray:
+            out = np.empty((2, len(z))) if fresh_output else reused
+            np.copyto(out[0], z)
+            np.copyto(out[1], z)
+            return out
+
+        if not fresh_output:
+            reused = np.zeros((2, len(z)))
+            run()  # written once before the timing
+        return run
+
+    return setup
+
+
+def prefix(f: Callable[[np.ndarray], object]) -> Callable[[np.ndarray], Call]:
+    return lambda z: lambda: f(z)
+
+
+# key: (label, setup(z) -> the timed call, samples, reference key of the "x ours" column)
+FILTERS: dict[str, tuple[str, Callable[[np.ndarray], Call], int, str | None]] = {
+    "ours_kf": ("speedcore KalmanRate.process (eqs. 9-12), one call", setup_ours_kf, N, None),
+    "ours_kf_out": ("  the same, out= the caller's arrays (reused when warm)", setup_ours_kf_out, N, "ours_kf"),
+    "ours_kf_chunks": ("  the same, 16384-sample chunks", setup_ours_kf_chunked, N, "ours_kf"),
+    "lfilter_kf": ("scipy.signal.lfilter, same steady-state KF", setup_lfilter_kf, N, "ours_kf"),
+    "python_kf": ("plain Python loop, same 2x2 recurrence", prefix(python_loop_kf), N_SLOW * 10, "ours_kf"),
+    "filterpy_kf": ("filterpy KalmanFilter, same model", prefix(filterpy_kf), N_SLOW, "ours_kf"),
+    "ours_rls": ("speedcore RlsRate.process (eqs. 13-14), one call", setup_ours_rls, N, None),
+    "ours_rls_out": ("  the same, out= the caller's arrays (reused when warm)", setup_ours_rls_out, N, "ours_rls"),
+    "ours_rls_chunks": ("  the same, 16384-sample chunks", setup_ours_rls_chunked, N, "ours_rls"),
+    "numpy_rls": ("plain numpy loop of eqs. 13-14", prefix(numpy_loop_rls), N_SLOW, "ours_rls"),
+    "padasip_rls": ("padasip FilterRLS, same regressor", prefix(padasip_rls), N_SLOW, "ours_rls"),
+    "ours_inplane": ("speedcore InPlaneYaw.process (docs/inplane.md), one call", setup_ours_inplane, N, None),
+    "limit_new": ("limit: numpy writes z into a new (2, N) array", setup_limit(True), N, None),
+    "limit_reused": ("limit: numpy writes z into a reused (2, N) array", setup_limit(False), N, None),
 }
+FRESH_RUNS = 5
+BYTES_PER_SAMPLE = 24  # what a rate filter moves: z read, omega and bias written (float64)
 
 
 def best_of(f: Callable[[], object], repeats: int) -> float:
@@ -192,10 +290,16 @@ def _status_mb(field: str) -> float:
     raise RuntimeError(f"{field} not in /proc/self/status")
 
 
-def reset_peak() -> float:
-    """Returns freed heap memory to the system (so a method cannot look free by reusing the data's temporaries),
-    resets the peak RSS to the current RSS (Linux clear_refs 5) and returns the current RSS, MB."""
+def trim_heap() -> None:
+    """Returns freed heap memory to the system, so a method cannot look free, or fast, by reusing the pages of
+    the data's temporaries."""
     ctypes.CDLL("libc.so.6").malloc_trim(0)
+
+
+def reset_peak() -> float:
+    """trim_heap, then resets the peak RSS to the current RSS (Linux clear_refs 5) and returns the current RSS,
+    MB."""
+    trim_heap()
     with open("/proc/self/clear_refs", "w") as f:
         f.write("5")
     return _status_mb("VmRSS")
@@ -205,30 +309,62 @@ def peak_mb() -> float:
     return _status_mb("VmHWM")
 
 
-def memory_child(method: str) -> None:
-    """Run one method once in this fresh process; print its peak RSS above the RSS with the data loaded."""
+def fresh_child(method: str) -> None:
+    """One call of one method in this fresh process: prints its seconds and its peak RSS above the RSS with the
+    data loaded (MB)."""
     if method == "decoder":
         stream = make_stream()
-        base = reset_peak()
-        ours_decoder(stream)
+        run: Call = lambda: ours_decoder(stream)
     else:
-        _, f, n = FILTERS[method]
+        _, setup, n, _ = FILTERS[method]
         z = make_data(n)
         kf_model()  # warm the imports of our module
-        if method in ("lfilter_kf",):
-            import scipy.signal  # noqa: F401
         if method == "filterpy_kf":
             import filterpy.kalman  # noqa: F401
         if method == "padasip_rls":
             import padasip  # noqa: F401
-        base = reset_peak()
-        f(z)
-    print(f"{peak_mb() - base:.1f}")
+        trim_heap()  # the arrays a setup allocates (out=) are new memory, as in a user's first call
+        run = setup(z)  # imports scipy for lfilter, builds the in-plane inputs
+    base = reset_peak()
+    t0 = time.perf_counter()
+    run()
+    dt = time.perf_counter() - t0
+    print(f"{dt:.9f} {peak_mb() - base:.1f}")
+
+
+def fresh(method: str) -> tuple[float, float]:
+    """The median seconds and peak MB of one call in FRESH_RUNS fresh processes."""
+    runs = []
+    for _ in range(FRESH_RUNS):
+        out = subprocess.run(
+            [sys.executable, __file__, "--fresh", method], capture_output=True, text=True, check=True
+        ).stdout.split()
+        runs.append((float(out[-2]), float(out[-1])))
+    return statistics.median(r[0] for r in runs), statistics.median(r[1] for r in runs)
+
+
+@dataclass(frozen=True)
+class Row:
+    label: str
+    n: int  # samples per call
+    warm_s: float
+    fresh_s: float
+    peak_mb: float
+    nbytes: int | None = None  # input bytes per call (the decoder)
+    ref: str | None = None  # the row of "x fresh" / "x warm"
+
+    @property
+    def warm(self) -> float:
+        return self.n / self.warm_s  # samples/s
+
+    @property
+    def fresh(self) -> float:
+        return self.n / self.fresh_s
 
 
 def main() -> int:
-    if len(sys.argv) == 3 and sys.argv[1] == "--memory":
-        memory_child(sys.argv[2])
+    if len(sys.argv) == 3 and sys.argv[1] == "--fresh":
+        fresh_child(sys.argv[2])
         return 0
     t_start = time.perf_counter()
     z = make_data()
@@ -252,42 +388,47 @@ def main() -> int:
     ]
     print("agreement: " + "; ".join(agreement))
 
-    rows: list[tuple[str, str, float, float | None]] = []
-    for key, (label, f, n) in FILTERS.items():
-        data = z[:n]
-        repeats = 5 if n >= N else 2
-        dt = best_of(functools.partial(f, data), repeats)
-        rows.append((key, label, n / dt, None))
-
+    rows: dict[str, Row] = {}
+    for key, (label, setup, n, ref) in FILTERS.items():
+        rows[key] = Row(label, n, best_of(setup(z[:n]), 5 if n >= N else 2), *fresh(key), ref=ref)
     stream = make_stream()
-    dt = best_of(lambda: ours_decoder(stream), 5)
     n_dec = ours_decoder(stream)
-    rows.append(
-        ("decoder", f"speedcore FrameDecoder.feed, 64 KiB chunks ({n_dec} samples)", n_dec / dt, len(stream) / dt)
-    )
+    warm = best_of(lambda: ours_decoder(stream), 5)
+    label = f"speedcore FrameDecoder.feed, 64 KiB chunks ({n_dec} samples)"
+    rows["decoder"] = Row(label, n_dec, warm, *fresh("decoder"), nbytes=len(stream))
 
-    mem = {}
-    for key, *_ in rows:
-        out = subprocess.run(
-            [sys.executable, __file__, "--memory", key], capture_output=True, text=True, check=True
-        ).stdout.strip()
-        mem[key] = float(out.splitlines()[-1])
-
-    ours_kf_rate = rows[0][2]
-    ours_rls_rate = next(r[2] for r in rows if r[0] == "ours_rls")
     print()
-    print(f"{'method':<58} {'Msamples/s':>11} {'MB/s':>8} {'x ours':>8} {'peak MB':>8}")
-    print("-" * 97)
-    for key, label, rate, mbps in rows:
-        ref = ours_kf_rate if "kf" in key else ours_rls_rate if "rls" in key else rate
-        ratio = f"{ref / rate:8.1f}" if ref != rate else f"{'1.0':>8}"
-        mb = f"{mbps / 1e6:8.1f}" if mbps else f"{'':>8}"
-        print(f"{label:<58} {rate / 1e6:11.3f} {mb} {ratio} {mem[key]:8.1f}")
-    print("-" * 97)
+    head = f"{'method':<58} {'fresh M/s':>10} {'warm M/s':>9} {'x fresh':>8} {'x warm':>7} {'MB/s':>7} {'peak MB':>8}"
+    print(head)
+    print("-" * len(head))
+    for row in rows.values():
+        base = rows[row.ref] if row.ref else None
+        x_fresh = f"{base.fresh / row.fresh:8.1f}" if base else f"{'':>8}"
+        x_warm = f"{base.warm / row.warm:7.1f}" if base else f"{'':>7}"
+        mbps = f"{row.nbytes / row.fresh_s / 1e6:7.0f}" if row.nbytes else f"{'':>7}"
+        print(
+            f"{row.label:<58} {row.fresh / 1e6:10.1f} {row.warm / 1e6:9.1f} {x_fresh} {x_warm} {mbps} {row.peak_mb:8.1f}"
+        )
+    print("-" * len(head))
     print(
-        "x ours: how many times faster our one-call batch is (KF rows vs ours_kf, RLS rows vs ours_rls). "
-        "peak MB: peak RSS above the loaded data, one fresh process per method (2M samples for the fast ones: "
-        "two float64 output arrays are 32 MB)."
+        f"fresh: one call in a new interpreter, median of {FRESH_RUNS}; warm: best of repeated calls in one process. "
+        "x fresh / x warm: how many times faster ours is (the row's own speedcore one-call batch). MB/s: the "
+        "decoder's input bytes (fresh). peak MB: peak RSS of the fresh call above the loaded data (2 M samples: "
+        "two float64 output columns are 32 MB)."
+    )
+    new, reused, kf, lf = rows["limit_new"], rows["limit_reused"], rows["ours_kf"], rows["lfilter_kf"]
+    print(
+        f"physical limit ({BYTES_PER_SAMPLE} B per sample moved by numpy): into new memory "
+        f"{BYTES_PER_SAMPLE * new.fresh / 1e9:.1f} GB/s = {new.fresh / 1e6:.0f} M samples/s (fresh), into reused "
+        f"memory {BYTES_PER_SAMPLE * reused.warm / 1e9:.1f} GB/s = {reused.warm / 1e6:.0f} M samples/s (warm); "
+        f"KalmanRate.process fresh at {kf.fresh / new.fresh:.0%} of the first, warm out= at "
+        f"{rows['ours_kf_out'].warm / reused.warm:.0%} of the second"
+    )
+    verdict = "met" if kf.fresh >= 2 * lf.fresh else "NOT met"
+    print(
+        f"target (issue 16): fresh KalmanRate.process >= 2 x fresh lfilter on {N} samples: target >= "
+        f"{2 * lf.fresh / 1e6:.0f} M samples/s, measured {kf.fresh / 1e6:.0f} M samples/s "
+        f"({kf.fresh / lf.fresh:.2f} x lfilter): {verdict}"
     )
     print(f"total bench time {time.perf_counter() - t_start:.1f} s")
     return 0

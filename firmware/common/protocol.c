@@ -1,6 +1,10 @@
 /* Wire protocol v1: see protocol.h and docs/protocol.md. */
 #include "protocol.h"
 
+#ifdef __AVR__
+#include <util/crc16.h> /* _crc_xmodem_update: the same CRC (poly 0x1021, MSB first), init left to the caller */
+#endif
+
 uint8_t proto_cfg(uint8_t gyro_fs_code, uint8_t accel_fs_code, uint8_t odr_code)
 {
     return (uint8_t)((gyro_fs_code & 0x07u) | ((accel_fs_code & 0x03u) << 3) | ((odr_code & 0x07u) << 5));
@@ -120,23 +124,34 @@ uint8_t proto_packet_check(const uint8_t *pkt, uint8_t len)
     return PKT_OK;
 }
 
-/* Byte-wise CRC-16/CCITT without a table (the polynomial 0x1021 = x^12 + x^5 + 1 unrolled into shifts): about
- * 20 AVR cycles a byte and no flash for a table. */
-uint16_t proto_crc16_update(uint16_t crc, uint8_t byte)
+/* Byte-wise CRC-16/CCITT without a table (the polynomial 0x1021 = x^12 + x^5 + 1 unrolled into shifts). */
+static inline uint16_t crc16_step(uint16_t crc, uint8_t byte)
 {
+#ifdef __AVR__
+    /* avr-libc's hand-written version of the same step: 20 cycles a byte. The C below compiles to about 65 on
+     * the AVR (16-bit shifts by 12 and 5 are loops there), and the CRC was then the receiver's largest CPU cost
+     * (simavr profile: 15 % at 960 frames/s). */
+    return _crc_xmodem_update(crc, byte);
+#else
     crc = (uint16_t)((crc >> 8) | (crc << 8));
     crc ^= byte;
     crc ^= (uint16_t)((crc & 0xFFu) >> 4);
     crc ^= (uint16_t)(crc << 12);
     crc ^= (uint16_t)((crc & 0xFFu) << 5);
     return crc;
+#endif
+}
+
+uint16_t proto_crc16_update(uint16_t crc, uint8_t byte)
+{
+    return crc16_step(crc, byte);
 }
 
 uint16_t proto_crc16(const uint8_t *data, uint16_t len)
 {
     uint16_t crc = PROTO_CRC_INIT;
     while (len--) {
-        crc = proto_crc16_update(crc, *data++);
+        crc = crc16_step(crc, *data++);
     }
     return crc;
 }

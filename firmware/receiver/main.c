@@ -15,9 +15,24 @@
 
 static rx_t rx;
 
-/* Timer2 compare match every 50 us: the radio half (nothing but one STATUS read when no packet waits). */
+/* Timer2 compare match every 50 us: the radio half. Nearly every tick finds the radio's RX FIFO empty, so that
+ * case is done here with the SPI registers (CSN low, a NOP returns STATUS, CSN high: about 100 cycles with the
+ * ISR's entry and exit); through rx_radio_poll -> nrf_status -> nrf_command -> hal calls it took about 270, which
+ * at 20,000 ticks a second was a third of the CPU (simavr profile), the largest fixed cost of the receiver. */
 ISR(TIMER2_COMPA_vect)
 {
+    uint8_t st;
+    if (rx.radio_ok && !rx.check_config) {
+        PORTB &= (uint8_t)~(1 << PB2);
+        SPDR = NRF_NOP;
+        while (!(SPSR & (1 << SPIF))) {
+        }
+        st = SPDR;
+        PORTB |= (1 << PB2);
+        if ((st & NRF_RX_P_NO_MASK) == NRF_RX_P_NO_EMPTY) {
+            return;
+        }
+    }
     rx_radio_poll(&rx);
 }
 

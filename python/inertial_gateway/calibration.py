@@ -41,14 +41,19 @@ F64 = npt.NDArray[np.float64]
 
 FORMAT = "inertial-gateway calibration"
 VERSION = 1
-ESTIMATES = ("radius_scale", "relative_scale", "track_width_m", "compass_offset_deg")
+ESTIMATES = ("radius_scale", "relative_scale", "track_width_m", "compass_offset_deg", "yaw_rate_offset_rad_s")
 MIN_GPS_SPEED_M_S = 0.5  # Doppler speeds below this are left out of eq. C1 (a still receiver's speed is noise)
 SPEED_GATE_SIGMA = 4.0  # eq. C1: a residual beyond this many sigma (robust) is an outlier epoch
 WINDOW_M = (150.0, 500.0)  # eq. C2: stretches of a quarter of the drive, within these bounds (m driven)
 COURSE_STEP_M = 10.0  # eq. C4: course over ground between fixes this far apart (1.5 m noise: about 12 deg)
 MIN_CHORD_FRACTION = 0.3  # eq. C2: a stretch whose GPS extent is below this fraction of its length says little
 CHANGE_SIGMA = 4.0  # eq. C5: a drive this many sigmas from the kept value means the vehicle has changed
-PRIOR_SIGMA_FLOOR = {"radius_scale": 2e-4, "relative_scale": 2e-4, "track_width_m": 2e-3, "compass_offset_deg": 0.5}
+PRIOR_SIGMA_FLOOR = {"radius_scale": 2e-4, "relative_scale": 2e-4, "track_width_m": 2e-3, "compass_offset_deg": 0.5,
+                     "yaw_rate_offset_rad_s": 2e-5}
+# eq. C7: the prior of the in-plane yaw-rate offset (MEMS gyros' g-sensitivity, 0.01-0.1 deg/s per g, gives a few
+# 1e-4 rad/s): the estimate is applied as its posterior mean with this prior, whatever its own sigma
+YAW_OFFSET_PRIOR_SIGMA_RAD_S = 2e-4
+GPS_WANDER_TAU_S = 60.0  # eq. C7: the fixes' errors are correlated over about this long
 
 
 @dataclass(frozen=True)
@@ -229,6 +234,16 @@ def apply(vehicle: VehicleConfig, cal: Calibration, thresholds: CalibrationConfi
         track_m = track.value
         applied.append("track_width_m")
     return dataclasses.replace(vehicle, left=left, right=right, track_width_m=track_m), applied
+
+
+def yaw_rate_offset_applied(cal: Calibration) -> float:
+    """The in-plane yaw-rate offset to take out (rad/s, eq. C7): the estimate's posterior mean with the prior
+    N(0, `YAW_OFFSET_PRIOR_SIGMA_RAD_S`^2), so a poorly known one is mostly left out (0 before any)."""
+    e = cal.estimates.get("yaw_rate_offset_rad_s")
+    if e is None or not (math.isfinite(e.value) and math.isfinite(e.sigma) and e.sigma > 0):
+        return 0.0
+    p2 = YAW_OFFSET_PRIOR_SIGMA_RAD_S**2
+    return e.value * p2 / (p2 + e.sigma**2)
 
 
 def compass_offset_applied(cal: Calibration, thresholds: CalibrationConfig) -> float | None:
@@ -479,3 +494,67 @@ def compass_offset(heading_t: F64, heading_yaw_enu: F64, course_t: F64, course_e
     for t, y, c in zip(course_t[inside], yaw, course_enu[inside], strict=True):
         est.add(float(t), float(y), float(c))
     return est.estimate()
+
+
+def yaw_rate_offset(dr_t: F64, dr_x: F64, dr_y: F64, dr_yaw: F64, gps_t: F64, gps_e: F64, gps_n: F64,
+                    min_duration_s: float = 120.0, step_s: float = 1.0) -> Estimate | None:
+    """Eq. C7: a constant offset ``r`` of the dead reckoning's yaw rate (the in-plane gyros' g-sensitivity: docs/
+    inplane.md) from GPS positions. The track is re-integrated from its own steps with the heading
+    ``theta0 + (psi - psi0) - r (t - t0)`` and fitted to the fixes with (x0, y0, theta0, r) free, by robust Gauss-Newton
+    (Huber, 2 sigma of the residuals); the heading error a yaw-rate offset makes grows with time, so its position
+    error with the square of it: minutes of driving pin it. Sigma from the fit's covariance with the residual
+    scale, times sqrt(`GPS_WANDER_TAU_S` / fix interval) (the wander correlates the fixes). None on drives shorter
+    than ``min_duration_s`` or with fewer than 30 fixes."""
+    inside = (gps_t >= dr_t[0]) & (gps_t <= dr_t[-1])
+    if gps_t[inside].size < 30 or dr_t[-1] - dr_t[0] < min_duration_s:
+        return None
+    tk = np.arange(dr_t[0], dr_t[-1], step_s)
+    xk, yk = np.interp(tk, dr_t, dr_x), np.interp(tk, dr_t, dr_y)
+    psi = np.interp(tk, dr_t, np.unwrap(dr_yaw))
+    dx, dy = np.diff(xk), np.diff(yk)
+    ds = np.hypot(dx, dy)
+    heading = np.arctan2(dy, dx) - psi[:-1]  # each step's direction relative to the DR heading (side slip, none)
+    tm = 0.5 * (tk[1:] + tk[:-1]) - tk[0]
+    gt, ge, gn = gps_t[inside], gps_e[inside], gps_n[inside]
+
+    def track(p: F64) -> tuple[F64, F64]:
+        x0, y0, th0, r = p
+        a = th0 + (psi[:-1] - psi[0]) + heading - r * tm
+        x = x0 + np.concatenate([[0.0], np.cumsum(ds * np.cos(a))])
+        y = y0 + np.concatenate([[0.0], np.cumsum(ds * np.sin(a))])
+        return np.interp(gt, tk, x), np.interp(gt, tk, y)
+
+    p = np.array([xk[0], yk[0], psi[0], 0.0])
+    w = np.ones(gt.size)
+    scale = 1.0
+    jac = np.zeros((2 * gt.size, 4))
+    for _ in range(8):
+        px, py = track(p)
+        res = np.concatenate([ge - px, gn - py])
+        steps = (1.0, 1.0, 1e-4, 1e-7)
+        for j, h in enumerate(steps):
+            q = p.copy()
+            q[j] += h
+            qx, qy = track(q)
+            jac[:, j] = np.concatenate([qx - px, qy - py]) / h
+        r2 = np.hypot(res[: gt.size], res[gt.size:])
+        scale = max(1.4826 * float(np.median(r2)), 0.5)
+        w = np.minimum(1.0, 2.0 * scale / np.maximum(r2, 1e-9))
+        ww = np.concatenate([w, w])
+        a = jac * ww[:, None]
+        try:
+            delta = np.linalg.solve(jac.T @ a, a.T @ res)
+        except np.linalg.LinAlgError:
+            return None
+        p = p + delta
+        if abs(delta[3]) < 1e-9:
+            break
+    ww = np.concatenate([w, w])
+    try:
+        cov = np.linalg.inv(jac.T @ (jac * ww[:, None])) * scale**2
+    except np.linalg.LinAlgError:
+        return None
+    dt_fix = float(np.median(np.diff(gt)))
+    sigma = math.sqrt(max(cov[3, 3], 0.0)) * math.sqrt(max(1.0, GPS_WANDER_TAU_S / max(dt_fix, 1e-3)))
+    # p[3] is the rate to take out of the DR heading: the offset the in-plane rates carry
+    return Estimate(float(p[3]), sigma, int(gt.size), "gps positions")

@@ -79,7 +79,11 @@ class GatewayCore:
         self._gnss = gnss
         self.gps_parser = gnss.GnssParser(cfg.gps_serial.format if cfg.gps_serial.format != "frames" else "nmea")
         self.utm = gnss.UtmProjector()
-        self.odometry = pipeline.OdometryEstimator(self.vehicle, cfg.filter, yaw_source=cfg.odometry.yaw_source)
+        # the in-plane yaw-rate offset (calibration eq. C7) is fitted offline over whole drives; the file brings it
+        self.odometry = pipeline.OdometryEstimator(
+            self.vehicle, cfg.filter, yaw_source=cfg.odometry.yaw_source,
+            inplane_offset_rad_s=calib.yaw_rate_offset_applied(self.calibration_prior),
+        )
         # the whole wheel path per chunk; it feeds the pipeline's core, which self.odometry keeps anchoring
         # (set_origin) and reporting (diagnostics)
         self.stream = speedcore.WheelStream(
@@ -571,6 +575,12 @@ class GatewayCore:
                 "rate_hz": self.heading_rate.rate(t_host),
             },
             "pose": {"rate_hz": self.pose_rate.rate(t_host), "fusion": self._fusion_diagnostics()},
+            "calibration": {  # the full estimates are on the calibration key
+                "applied": list(self.calibration_applied),
+                "speed_epochs": self.speed_scale.n,
+                "speed_outliers": self.speed_scale.outliers,
+                "compass_pairs": self.compass_cal.n,
+            },
             "core_errors": self.core_errors,
         }
         return json_safe(out)  # type: ignore[no-any-return]

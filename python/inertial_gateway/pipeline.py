@@ -334,6 +334,8 @@ class OdometryEstimator:
     left, 1 right; accelerometer (N, 3) m/s^2 with NaN rows, or None). ``sample_rate_hz`` is the per-wheel gyro
     rate (a float, or a mapping wheel name -> rate). ``yaw_source`` is where the heading comes from (`YAW_SOURCES`,
     the config's ``[odometry] yaw_source``; see the module docstring): the default "differential" is eq. 16.
+    ``inplane_offset_rad_s``: a constant offset of the in-plane yaw rates to take out (docs/inplane.md eq. I23; the
+    self-calibration's ``yaw_rate_offset_rad_s``).
     """
 
     def __init__(
@@ -342,6 +344,7 @@ class OdometryEstimator:
         filt: FilterConfig,
         sample_rate_hz: float | Mapping[str, float] = 1660.0,
         yaw_source: str = "differential",
+        inplane_offset_rad_s: float = 0.0,
     ) -> None:
         if yaw_source not in YAW_SOURCES:
             raise ValueError(f"yaw_source must be one of {', '.join(YAW_SOURCES)}, got {yaw_source!r}")
@@ -356,7 +359,8 @@ class OdometryEstimator:
         self.output_rate_hz = float(filt.output_rate_hz)
         inplane = yaw_source != "differential"
         left, right = (_wheel_core(vehicle.wheel(w), filt, self.sample_rates_hz[w], inplane) for w in WHEEL_NAMES)
-        self._core = speedcore.OdometryPipeline(left, right, vehicle.track_width_m, yaw_source=yaw_source)
+        self._core = speedcore.OdometryPipeline(left, right, vehicle.track_width_m, yaw_source=yaw_source,
+                                                inplane_offset_rad_s=inplane_offset_rad_s)
         self._origin = (0.0, 0.0, 0.0)
 
     @property

@@ -322,6 +322,12 @@ def drive_calibration(drive: Drive, result: OdometryOutput, vehicle: VehicleConf
             out["track_width_m"] = track
         if rel is not None:
             out["relative_scale"] = dataclasses.replace(rel, value=rel.value + e_in_use)
+    # eq. C7: a constant offset of the in-plane yaw rate (gyro g-sensitivity) from the fixes
+    od = result.odom
+    if ip is not None and len(od) > 1:
+        r = calib.yaw_rate_offset(od.t, od.x_m, od.y_m, od.yaw_enu, gps.t, gps.east_m, gps.north_m)
+        if r is not None:
+            out["yaw_rate_offset_rad_s"] = dataclasses.replace(r, value=r.value + calib.yaw_rate_offset_applied(in_use))
     # eq. C4: compass offset against the course over ground
     h = drive.heading
     if h is not None and len(h):
@@ -378,14 +384,16 @@ def run_pipeline(
     yaw_source: str = "differential",
     seed_from: OdometryEstimator | None = None,
     keep: list[OdometryEstimator] | None = None,
+    inplane_offset_rad_s: float = 0.0,
 ) -> tuple[OdometryOutput, dict[str, Any], dict[str, float]]:
     """The daemon's estimation code over the whole drive: returns the outputs, diagnostics and sample rates.
-    ``seed_from``: an earlier pass whose in-plane estimators start this one's; ``keep`` receives the estimator."""
+    ``seed_from``: an earlier pass whose in-plane estimators start this one's; ``keep`` receives the estimator;
+    ``inplane_offset_rad_s``: the in-plane yaw-rate offset to take out (calibration eq. C7)."""
     rates = drive.imu.sample_rate_hz()
     for w in WHEEL_NAMES:
         if not math.isfinite(rates[w]):
             raise DriveError(drive.path / "imu.csv", None, f"wheel '{w}' has fewer than 2 samples")
-    pipe = OdometryEstimator(vehicle, filt, rates, yaw_source=yaw_source)
+    pipe = OdometryEstimator(vehicle, filt, rates, yaw_source=yaw_source, inplane_offset_rad_s=inplane_offset_rad_s)
     pipe.set_origin(*origin)
     if seed_from is not None:
         pipe.seed_inplane_from(seed_from)
@@ -560,7 +568,8 @@ def process_loaded(
     t0 = time.perf_counter()
     first: list[OdometryEstimator] = []
     result, diag, rates = run_pipeline(drive, vehicle, filt, origin, Progress("pipeline", enabled=show),
-                                       yaw_source=odometry.yaw_source, keep=first)
+                                       yaw_source=odometry.yaw_source, keep=first,
+                                       inplane_offset_rad_s=calib.yaw_rate_offset_applied(prior) if self_calibrate else 0.0)
     timings["pipeline_s"] = time.perf_counter() - t0
     self_cal: dict[str, Any] | None = None
     if self_calibrate:
@@ -577,7 +586,8 @@ def process_loaded(
         t0 = time.perf_counter()
         # the second pass starts the in-plane estimators from the first's (offline looks ahead)
         result, diag, rates = run_pipeline(drive, vehicle, filt, origin, Progress("pipeline (calibrated)",
-                                           enabled=show), yaw_source=odometry.yaw_source, seed_from=first[0])
+                                           enabled=show), yaw_source=odometry.yaw_source, seed_from=first[0],
+                                           inplane_offset_rad_s=calib.yaw_rate_offset_applied(posterior))
         timings["pipeline_calibrated_s"] = time.perf_counter() - t0
         saved = False
         if calibration_file is not None and file_usable:
@@ -597,7 +607,8 @@ def process_loaded(
             "thresholds": dataclasses.asdict(cal_cfg),
             "radius_scale_convergence": convergence,
             "vehicle": {"radius_scale_left": vehicle.left.radius_scale, "radius_scale_right": vehicle.right.radius_scale,
-                        "track_width_m": vehicle.track_width_m},
+                        "track_width_m": vehicle.track_width_m,
+                        "inplane_yaw_rate_offset_rad_s": calib.yaw_rate_offset_applied(posterior)},
         }
 
     calibration: dict[str, Any] | None = None

@@ -49,7 +49,8 @@ PROTOCOL_VERSION: int
 PROTOCOL_TABLES: dict[str, Any]
 """The sensor tables of the radio packet's ``cfg`` byte (docs/protocol.md): ``GYRO_FULL_SCALES`` and
 ``ACCEL_FULL_SCALES`` as lists of (code, range in dps or g, sensitivity in mdps or mg per LSB), ``OUTPUT_DATA_RATES``
-as (code, Hz), ``MAX_GYRO_SAMPLES`` (gyro samples per packet)."""
+as (code, Hz), ``MAX_GYRO_SAMPLES`` (gyro samples per GYRO packet), ``MAX_GYRO_ACCEL_SAMPLES`` (gyro samples per
+GYRO_ACCEL packet, whose first also carries the accelerometer)."""
 
 class SpeedcoreError(Exception):
     """Base of every error raised by speedcore."""
@@ -124,9 +125,16 @@ class FrameEncoder:
     def encode(
         self, t_node_us: int, rx_t_us: int, gyro_rad_s: npt.ArrayLike, accel_m_s2: npt.ArrayLike | None = None
     ) -> bytes:
-        """One packet (GYRO with 1..4 samples, or IMU with 1..2 when accel given), framed. Values are quantised
+        """One packet (GYRO with 1..4 samples, or IMU with 1..2 when accel given: one accelerometer row per sample;
+        GYRO_ACCEL is ``encode_gyro_accel``), framed. Values are quantised
         to the full scale (saturating). Arrays of shape (N, 3) or (3,). Times are taken modulo 2^32 like
         ``micros()``. Advances ``seq``. FrameError for a wrong number of samples or NaN."""
+    def encode_gyro_accel(
+        self, t_node_us: int, rx_t_us: int, gyro_rad_s: npt.ArrayLike, accel_m_s2: npt.ArrayLike
+    ) -> bytes:
+        """One GYRO_ACCEL packet (docs/protocol.md): 1..3 gyro samples (shape (N, 3) or (3,)) and the accelerometer
+        sample taken with the first (shape (3,) or (1, 3)), framed; decoded, the later samples' accelerometer is NaN.
+        Quantised and saturated like ``encode``. Advances ``seq``. FrameError for a wrong number of samples or NaN."""
     def encode_status(
         self,
         t_node_us: int,
@@ -254,7 +262,11 @@ class KalmanRate:
         """(omega_rad_s, bias_rad_s) now."""
     def update(self, z_rad_s: float) -> tuple[float, float]:
         """One sample of the axle gyro; returns (omega_rad_s, bias_rad_s)."""
-    def process(self, z_rad_s: npt.ArrayLike) -> tuple[_F64, _F64]: ...
+    def process(self, z_rad_s: npt.ArrayLike, *, out: tuple[_F64, _F64] | None = None) -> tuple[_F64, _F64]:
+        """Batch: (omega_rad_s, bias_rad_s) after each sample. New arrays share one allocation (rows of a (2, N)
+        array); ``out=(omega, bias)`` fills the caller's writeable, C-contiguous float64 arrays of shape (N,)
+        instead and returns them (numpy's convention: reuse them across calls to avoid page faults), else
+        ParameterError."""
     def set_bias(self, bias_rad_s: float) -> None:
         """Sets the bias keeping omega + b, so the rate estimate moves by the opposite amount at once."""
 
@@ -271,7 +283,8 @@ class RlsRate:
 
     def __new__(cls, forgetting: float = 0.999, initial_bias_rad_s: float = 0.0, p0: float = 1.0) -> Self: ...
     def update(self, z_rad_s: float) -> tuple[float, float]: ...
-    def process(self, z_rad_s: npt.ArrayLike) -> tuple[_F64, _F64]: ...
+    def process(self, z_rad_s: npt.ArrayLike, *, out: tuple[_F64, _F64] | None = None) -> tuple[_F64, _F64]:
+        """Batch: (omega_rad_s, bias_rad_s) after each sample; ``out=`` as in ``KalmanRate.process``."""
     def set_bias(self, bias_rad_s: float) -> None: ...
     @property
     def state(self) -> tuple[float, float]:
@@ -423,7 +436,8 @@ class OdometryPipeline:
     bit. ``speed_noise_m_s_rthz``: white noise density of one wheel's speed (the differential's own variance);
     ``relative_scale_sigma`` and ``yaw_gain_sigma``: prior sigmas of the fit; ``scale_time_s``: its memory in
     seconds of rolling; ``error_correlation_s``: correlation time of the in-plane rate errors (a step weighs
-    step / this); ``min_speed_m_s``: the fit runs above this speed. ParameterError for invalid settings."""
+    step / this); ``min_speed_m_s``: the fit runs above this speed; ``inplane_offset_rad_s``: a constant offset taken out of the
+    in-plane rates (eq. I23, from the self-calibration). ParameterError for invalid settings."""
 
     def __new__(
         cls,
@@ -437,6 +451,7 @@ class OdometryPipeline:
         scale_time_s: float = 600.0,
         error_correlation_s: float = 1.0,
         min_speed_m_s: float = 1.0,
+        inplane_offset_rad_s: float = 0.0,
     ) -> Self: ...
     def feed(
         self,

@@ -286,3 +286,34 @@ def test_radius_within_0_5_percent_over_2_km_from_positions_only(seed: int, tmp_
                             cal_cfg=CalibrationConfig(radius_sigma_max=0.01))
     assert report["self_calibration"]["this_drive"]["radius_scale"]["source"] == "gps positions"
     assert all(abs(b) <= 0.5 for b in _speed_bias_pct(report)), _speed_bias_pct(report)
+
+
+def test_yaw_rate_offset_from_positions() -> None:
+    """Eq. C7: a track whose heading drifts by 3e-4 rad/s (5 min of a car on a figure of eight), fixes with 1.5 m
+    white noise and 3 m / 60 s wander: the offset is found within its sigma, and a track without it gives ~0."""
+    rng = np.random.default_rng(11)
+    t = np.arange(0.0, 300.0, 0.01)
+    yaw_true = 0.8 * np.sin(2 * np.pi * t / 100.0)
+    v = 8.0
+    x = np.cumsum(v * np.cos(yaw_true)) * 0.01
+    y = np.cumsum(v * np.sin(yaw_true)) * 0.01
+    gt = t[::20]
+    wander = np.zeros((gt.size, 2))
+    phi = math.exp(-0.2 / 60.0)
+    for k in range(1, gt.size):
+        wander[k] = phi * wander[k - 1] + rng.normal(0, 3.0 * math.sqrt(1 - phi**2), 2)
+    ge = np.interp(gt, t, x) + wander[:, 0] + rng.normal(0, 1.5, gt.size)
+    gn = np.interp(gt, t, y) + wander[:, 1] + rng.normal(0, 1.5, gt.size)
+    for r_true in (3e-4, 0.0):
+        yaw_dr = yaw_true + r_true * t
+        dx = np.cumsum(v * np.cos(yaw_dr)) * 0.01
+        dy = np.cumsum(v * np.sin(yaw_dr)) * 0.01
+        est = calib.yaw_rate_offset(t, dx, dy, yaw_dr, gt, ge, gn)
+        assert est is not None and est.sigma < 2e-4
+        assert est.value == pytest.approx(r_true, abs=max(3 * est.sigma, 5e-5)), (r_true, est)
+    # applied as the posterior with its prior: a poorly known offset is mostly left out
+    cal = calib.Calibration.for_vehicle(CAR)
+    cal.estimates["yaw_rate_offset_rad_s"] = calib.Estimate(1e-3, 1e-3, 10, "gps positions")
+    assert abs(calib.yaw_rate_offset_applied(cal)) < 1e-4
+    cal.estimates["yaw_rate_offset_rad_s"] = calib.Estimate(3e-4, 2e-5, 10, "gps positions")
+    assert calib.yaw_rate_offset_applied(cal) == pytest.approx(3e-4, rel=0.02)

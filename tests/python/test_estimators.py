@@ -221,6 +221,75 @@ def test_rls_gives_usable_wheel_rates() -> None:
     assert rls.update(float("inf")) == rls.state
 
 
+# ------------------------------------------------------------------------------------ out= of the rate filters
+
+RATE_FILTERS: dict[str, Callable[[], sc.KalmanRate | sc.RlsRate]] = {
+    "kalman": lambda: sc.KalmanRate(FS, sc.GyroNoise.lsm6ds33(), initial_bias_rad_s=0.02),
+    "rls": lambda: sc.RlsRate(0.99, initial_bias_rad_s=0.02),
+}
+
+
+@pytest.mark.parametrize("make", RATE_FILTERS.values(), ids=RATE_FILTERS.keys())
+# below and above the lengths that release the GIL (4096) and touch the pages ahead on a second thread (2^18)
+@pytest.mark.parametrize("n", [0, 1, 1000, 20_000, 300_000])
+def test_out_gives_the_allocating_result_in_the_callers_arrays(
+    make: Callable[[], sc.KalmanRate | sc.RlsRate], n: int
+) -> None:
+    _, z, _ = wheel_rate(n, seed=8)
+    z[n // 3 : n // 3 + 5] = np.nan  # held samples too
+    ref = make()
+    w_new, b_new = ref.process(z)
+    assert w_new.dtype == np.float64 and w_new.shape == b_new.shape == (n,)
+    assert w_new.base is not None and w_new.base is b_new.base  # one allocation for both columns
+    assert not np.shares_memory(w_new, b_new)
+
+    f = make()
+    w, b = np.full(n, -1.0), np.full(n, -1.0)
+    got = f.process(z, out=(w, b))
+    assert got[0] is w and got[1] is b  # the caller's arrays, filled in place, no copy
+    assert np.array_equal(w, w_new) and np.array_equal(b, b_new)  # bit-identical to the allocating call
+    assert f.state == ref.state
+
+    # reused across chunks (each below 2^18: one call on one thread): views into one (2, N) buffer
+    f = make()
+    buf = np.empty((2, n))
+    for lo, hi in zip([0, n // 4, n // 2], [n // 4, n // 2, n]):
+        f.process(z[lo:hi], out=(buf[0, lo:hi], buf[1, lo:hi]))
+    assert np.array_equal(buf[0], w_new) and np.array_equal(buf[1], b_new)
+
+
+@pytest.mark.parametrize("make", RATE_FILTERS.values(), ids=RATE_FILTERS.keys())
+def test_out_rejects_arrays_it_cannot_fill(make: Callable[[], sc.KalmanRate | sc.RlsRate]) -> None:
+    n = 5000
+    _, z, _ = wheel_rate(n, seed=9)
+    ok = np.empty(n)
+    read_only = np.empty(n)
+    read_only.flags.writeable = False
+    bad: list[tuple[object, str]] = [
+        ((np.empty(n - 1), ok), r"out\[0\] \(omega_rad_s\): must have shape \(5000,\) like the input, got \(4999,\)"),
+        ((ok, np.empty((n, 1))), r"out\[1\] \(bias_rad_s\): must have shape .* got \(5000, 1\)"),
+        ((np.empty(n, np.float32), ok), r"out\[0\].*dtype float64, got float32"),
+        ((ok, np.empty(n, np.int64)), r"out\[1\].*dtype float64, got int64"),
+        ((np.empty(2 * n)[::2], ok), r"out\[0\].*C-contiguous"),
+        ((read_only, np.empty(n)), r"out\[0\].*writeable"),
+        ((ok, ok), r"out\[1\].*must not share memory"),
+        ((z, ok), r"out\[0\].*must not share memory"),
+        ((ok.tolist(), np.empty(n)), r"out\[0\].*must be a numpy array, got list"),
+        ([ok, np.empty(n)], r"out: must be a tuple of 2 float64 arrays \(omega_rad_s, bias_rad_s\), got list"),
+        ((ok,), r"out: must be a tuple of 2"),
+    ]
+    f = make()
+    f.process(z[:100])
+    state = f.state
+    z_before = z.copy()
+    for out, message in bad:
+        with pytest.raises(sc.ParameterError, match=message):
+            f.process(z, out=out)  # type: ignore[arg-type]
+    assert f.state == state and np.array_equal(z, z_before)  # a rejected call changes nothing
+    with pytest.raises(TypeError):
+        f.process(z, (ok, np.empty(n)))  # type: ignore[misc]  # out is keyword-only
+
+
 # -------------------------------------------------------------------------------------------------- BiasInit
 
 

@@ -639,13 +639,11 @@ def test_serial_mode_plays_real_frames_and_nmea_into_ptys(tmp_path: Path) -> Non
     assert stats["crc_errors"] == 0 and stats["cobs_errors"] == 0 and stats["bad_packets"] == 0
     assert stats["frames_ok"] > 2 * 415 * 3
     drive = sim.simulate("short", seed=5, rate_hz=1660.0, keep_components=False)
-    for ws in drive.wheels:
+    for ws, sp in zip(drive.wheels, serialsim.serial_packets(drive), strict=True):
         sel = cols["node"] == ws.node
         got = cols["gyro_rad_s"][sel]
         assert len(got) > 1660 * 3
-        kept = np.concatenate(
-            [ws.gyro_rad_s[f : f + n] for f, n, lost in zip(ws.pkt_first, ws.pkt_n, ws.pkt_lost) if not lost]
-        )
+        kept = np.concatenate([ws.gyro_rad_s[f : f + n] for f, n, lost in zip(sp.first, sp.n, sp.lost) if not lost])
         assert np.allclose(got, kept[: len(got)], atol=1e-9)
         t_node = cols["t_node_s"][sel]
         step = np.median(np.diff(t_node))
@@ -670,6 +668,67 @@ def test_serial_mode_plays_real_frames_and_nmea_into_ptys(tmp_path: Path) -> Non
     lat0, lon0 = drive.origin_lat_lon
     assert all(abs((f.lat_deg or 0.0) - lat0) < 5e-4 and abs((f.lon_deg or 0.0) - lon0) < 5e-4 for f in fixes)
     assert abs(np.angle(np.exp(1j * (heads[0].yaw_enu - drive.heading_yaw_enu[0])))) < 1e-3
+
+
+def test_serial_mode_carries_the_accelerometer_at_over_200_hz_per_wheel(tmp_path: Path) -> None:
+    """The played wheel stream (GYRO_ACCEL packets, the firmware's default) decodes with the drive's accelerometer
+    on the first sample of every packet, NaN on the others: a third of 1660 Hz per wheel, well above 200 Hz."""
+    from inertial_gateway.speedcore import FrameDecoder
+
+    wheel_bytes, _, ports, _ = _play(tmp_path, 6, ["--duration", "3"], 2.5)
+    assert ports["packets"] == "gyro_accel"
+    dec = FrameDecoder()
+    cols = dec.feed(wheel_bytes)
+    assert dec.stats["crc_errors"] == 0 and dec.stats["bad_packets"] == 0
+    drive = sim.simulate("short", seed=6, rate_hz=1660.0, keep_components=False)
+    # the simulated drive's accelerometer is already quantised to its full scale: the packets carry it exactly
+    lsb = sim.ACCEL_SENSITIVITY_MG[int(drive.meta["models"]["accel"]["full_scale_g"])] * 1e-3 * sim.G_M_S2
+    tol = lsb / 2 + 1e-9
+    for ws, sp in zip(drive.wheels, serialsim.serial_packets(drive), strict=True):
+        sel = cols["node"] == ws.node
+        accel, t = cols["accel_m_s2"][sel], cols["t_node_s"][sel]
+        has = np.isfinite(accel).all(axis=1)
+        assert np.isnan(accel[~has]).all()
+        span = t[-1] - t[0]
+        assert span > 1.5
+        rate = has.sum() / span
+        assert 200.0 <= rate <= 1.02 * ws.odr_hz / 3, rate  # 553 Hz less the packets lost on the radio
+        # exactly the drive's accelerometer at each delivered packet's first sample
+        firsts = np.array([f for f, lost in zip(sp.first, sp.lost, strict=True) if not lost])
+        want = ws.accel_m_s2[firsts[: has.sum()]]
+        assert np.allclose(accel[has], want, atol=tol)
+        assert np.array_equal(np.flatnonzero(has) % 3, np.zeros(has.sum(), int))  # on sample 0 of 3-sample packets
+
+
+def test_serial_packets_gyro_accel_follow_the_drive_radio_and_gyro_kind_is_the_old_stream(
+    short_drive: sim.SimulatedDrive,
+) -> None:
+    from inertial_gateway.speedcore import FrameDecoder
+
+    d = short_drive
+    ga, gy = serialsim.serial_packets(d), serialsim.serial_packets(d, "gyro")
+    for ws, p, q in zip(d.wheels, ga, gy, strict=True):
+        assert set(np.unique(p.n)) <= {1, 2, 3} and p.n.sum() == len(ws.t_true) == q.n.sum()
+        assert np.all(np.diff(p.t_arrival) >= 0) and np.all(p.t_arrival > ws.t_true[p.first + p.n - 1])
+        # losses come from the drive's radio: about the same share of packets, bursts kept
+        assert abs(p.lost.mean() - ws.pkt_lost.mean()) < 0.02
+        assert np.array_equal(q.first, ws.pkt_first) and np.array_equal(q.lost, ws.pkt_lost)
+        assert np.all(p.status_after >= 0) and np.all(p.status_after < len(p.first))
+    with pytest.raises(ValueError):
+        serialsim.serial_packets(d, "imu")
+    # both kinds encode the same samples; only GYRO_ACCEL carries the accelerometer
+    for kind, want_accel in (("gyro_accel", True), ("gyro", False)):
+        plan = serialsim.serial_packets(d, kind)
+        sched = serialsim.wheel_schedule(d, plan)
+        enc = serialsim.WheelEncoder(d, plan)
+        data = b"".join(
+            enc.frame(float(sched.t_arrival[i]), int(sched.kind[i]), int(sched.node[i]), int(sched.index[i]))[0]
+            for i in range(min(len(sched.t_arrival), 3000))
+        )
+        dec = FrameDecoder()
+        cols = dec.feed(data)
+        assert dec.stats["bad_packets"] == 0 and dec.stats["crc_errors"] == 0
+        assert bool(np.isfinite(cols["accel_m_s2"]).any()) == want_accel
 
 
 def test_vectornav_ins_sentences_carry_yaw_and_a_valid_checksum(short_drive: sim.SimulatedDrive) -> None:

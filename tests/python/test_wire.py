@@ -56,8 +56,9 @@ def encoder_for(node: int, cfg: int, seq: int) -> sc.FrameEncoder:
     return enc
 
 
-def stream_of(n_packets: int, seed: int = 1, imu_every: int = 5) -> tuple[bytes, list[bytes]]:
-    """Two nodes at 1660 Hz, 4-sample GYRO packets with an IMU packet now and then, plus status frames."""
+def stream_of(n_packets: int, seed: int = 1, imu_every: int = 5, ga_every: int = 3) -> tuple[bytes, list[bytes]]:
+    """Two nodes at 1660 Hz, 4-sample GYRO packets with an IMU packet and 3-sample GYRO_ACCEL packets now and then,
+    plus status frames."""
     rng = np.random.default_rng(seed)
     encs = [sc.FrameEncoder(0), sc.FrameEncoder(1)]
     t = [1000, 1300]
@@ -71,6 +72,9 @@ def stream_of(n_packets: int, seed: int = 1, imu_every: int = 5) -> tuple[bytes,
         if k % imu_every == 0:
             frames.append(enc.encode(t[node], t[node] + 900, rng.normal(0, 3, (2, 3)), rng.normal(0, 9, (2, 3))))
             t[node] += 2 * 602
+        elif k % ga_every == 0:
+            frames.append(enc.encode_gyro_accel(t[node], t[node] + 900, rng.normal(0, 3, (3, 3)), rng.normal(0, 9, 3)))
+            t[node] += 3 * 602
         else:
             frames.append(enc.encode(t[node], t[node] + 900, rng.normal(0, 3, (4, 3))))
             t[node] += 4 * 602
@@ -97,7 +101,8 @@ def decode_in_chunks(data: bytes, sizes: list[int]) -> tuple[dict[str, np.ndarra
 
 def test_vectors_encode_byte_for_byte() -> None:
     vectors = parse_vectors()
-    assert len(vectors) == 8
+    assert len(vectors) == 11
+    assert {v["radio"][0] for v in vectors if "radio" in v} == {0, 1, 2, 3}
     for v in vectors:
         if "rxstatus" in v:
             up, rx, ovf, drops, bad, fw, ch = v["rxstatus"]
@@ -107,6 +112,11 @@ def test_vectors_encode_byte_for_byte() -> None:
             enc = encoder_for(node, cfg, seq)
             if ptype == 2:
                 got = enc.encode_status(t_us, rx_t, *v["status"])
+            elif ptype == 3:  # GYRO_ACCEL: the first row has the accelerometer
+                rows = v["samples"]
+                gyro = np.array([r[:3] for r in rows], dtype=float) * gyro_lsb_rad_s(cfg)
+                accel = np.array(rows[0][3:], dtype=float) * accel_lsb_m_s2(cfg)
+                got = enc.encode_gyro_accel(t_us, rx_t, gyro, accel)
             else:
                 counts = np.array(v["samples"], dtype=float)
                 gyro = counts[:, :3] * gyro_lsb_rad_s(cfg)
@@ -149,17 +159,22 @@ def test_vectors_decode_to_counts_times_sensitivity() -> None:
                 }
             ]
             continue
-        counts = np.array(v["samples"], dtype=float)
-        n = len(counts)
+        rows = v["samples"]
+        n = len(rows)
+        counts = np.array([r[:3] for r in rows], dtype=float)
         assert out["gyro_rad_s"].shape == (n, 3) and out["accel_m_s2"].shape == (n, 3)
         assert out["node"].dtype == np.uint8 and out["seq"].dtype == np.uint16
         np.testing.assert_array_equal(out["node"], node)
         np.testing.assert_array_equal(out["seq"], seq)
-        np.testing.assert_allclose(out["gyro_rad_s"], counts[:, :3] * gyro_lsb_rad_s(cfg), rtol=1e-14, atol=0)
-        if ptype == 1:
-            np.testing.assert_allclose(out["accel_m_s2"], counts[:, 3:] * accel_lsb_m_s2(cfg), rtol=1e-14, atol=0)
-        else:
-            assert np.isnan(out["accel_m_s2"]).all()
+        np.testing.assert_allclose(out["gyro_rad_s"], counts * gyro_lsb_rad_s(cfg), rtol=1e-14, atol=0)
+        # the accelerometer where the row has one (IMU: every row; GYRO_ACCEL: the first), NaN elsewhere
+        for i, r in enumerate(rows):
+            assert len(r) == 3 or ptype == 1 or (ptype == 3 and i == 0), v["name"]
+            if len(r) == 6:
+                want = np.array(r[3:], dtype=float) * accel_lsb_m_s2(cfg)
+                np.testing.assert_allclose(out["accel_m_s2"][i], want, rtol=1e-14, atol=0)
+            else:
+                assert np.isnan(out["accel_m_s2"][i]).all()
         # one packet only: the sample interval is the fallback 1 / ODR
         expected_t = (t_us + np.arange(n) * 1e6 / ODR_HZ[cfg >> 5]) / 1e6
         np.testing.assert_allclose(out["t_node_s"], expected_t, rtol=0, atol=1e-12)
@@ -201,6 +216,34 @@ def test_samples_roundtrip_within_half_an_lsb_and_saturate() -> None:
     # a single (3,) sample and plain lists are accepted
     one = sc.FrameDecoder().feed(enc.encode(10, 20, [0.1, 0.2, 0.3]))
     assert one["gyro_rad_s"].shape == (1, 3)
+
+
+def test_gyro_accel_packets_roundtrip_with_the_accelerometer_on_their_first_sample() -> None:
+    enc = sc.FrameEncoder(1, gyro_fs_dps=1000, accel_fs_g=8, odr_hz=1660)
+    rng = np.random.default_rng(8)
+    dec = sc.FrameDecoder()
+    g_lsb, a_lsb = 35.0e-3 * math.pi / 180, 0.244e-3 * G
+    t = 10_000
+    gyro_all, accel_first = [], []
+    for k in range(60):
+        n = 1 + k % 3
+        gyro, accel = rng.uniform(-8, 8, (n, 3)), rng.uniform(-60, 60, 3)
+        frame = enc.encode_gyro_accel(t, t + 1500, gyro, accel)
+        assert len(frame) <= 41 and frame[-1] == 0 and frame.count(0) == 1
+        out = dec.feed(frame)
+        assert out["gyro_rad_s"].shape == (n, 3)
+        assert np.all(np.abs(out["gyro_rad_s"] - gyro) <= g_lsb / 2 + 1e-12)
+        assert np.all(np.abs(out["accel_m_s2"][0] - accel) <= a_lsb / 2 + 1e-12)
+        assert np.isnan(out["accel_m_s2"][1:]).all()
+        gyro_all.append(gyro)
+        accel_first.append(accel)
+        t += n * 602
+    assert dec.stats["samples"] == sum(len(g) for g in gyro_all) and dec.stats["bad_packets"] == 0
+    assert enc.seq == 60
+    # a (1, 3) accelerometer and plain lists work; saturation at the full scale as for the other packets
+    one = sc.FrameDecoder().feed(enc.encode_gyro_accel(0, 0, [0.1, 0.2, 0.3], [[1e6, -1e6, 0.0]]))
+    np.testing.assert_allclose(one["accel_m_s2"][0], [32767 * a_lsb, -32768 * a_lsb, 0.0])
+    assert sc.PROTOCOL_TABLES["MAX_GYRO_ACCEL_SAMPLES"] == 3
 
 
 def test_garbage_between_frames_costs_only_itself() -> None:
@@ -255,12 +298,19 @@ def test_bit_errors_and_dropped_bytes_lose_only_the_damaged_frames() -> None:
     assert st["samples"] == good.stats["samples"]
     # no corrupted sample: every decoded (node, seq) row equals the clean decode of that packet
     ref = sc.FrameDecoder().feed(b"".join(frames))
-    ref_rows = {
-        (int(n), int(s), i % 4): g.tobytes()
-        for i, (n, s, g) in enumerate(zip(ref["node"], ref["seq"], ref["gyro_rad_s"], strict=True))
-    }
-    for i, (n, s, g) in enumerate(zip(out["node"], out["seq"], out["gyro_rad_s"], strict=True)):
-        assert ref_rows[(int(n), int(s), i % 4)] == g.tobytes()
+
+    def rows(cols: dict[str, np.ndarray]) -> list[tuple[int, int, int, bytes]]:
+        """(node, seq, sample index within its packet, gyro and accel bytes) of every decoded sample."""
+        out_rows, prev, i = [], None, 0
+        for n, s, g, a in zip(cols["node"], cols["seq"], cols["gyro_rad_s"], cols["accel_m_s2"], strict=True):
+            i = i + 1 if (int(n), int(s)) == prev else 0
+            prev = (int(n), int(s))
+            out_rows.append((int(n), int(s), i, g.tobytes() + a.tobytes()))
+        return out_rows
+
+    ref_rows = {r[:3]: r[3] for r in rows(ref)}
+    for r in rows(out):
+        assert ref_rows[r[:3]] == r[3]
 
 
 def test_input_types_and_partial_frames() -> None:
@@ -360,6 +410,12 @@ def test_error_classes() -> None:
         enc.encode(0, 0, np.zeros((2, 4)))
     with pytest.raises(sc.FrameError):
         enc.encode(0, 0, np.array([[np.nan, 0.0, 0.0]]))
+    with pytest.raises(sc.FrameError):
+        enc.encode_gyro_accel(0, 0, np.zeros((4, 3)), np.zeros(3))  # at most 3 gyro samples
+    with pytest.raises(sc.FrameError):
+        enc.encode_gyro_accel(0, 0, np.zeros((3, 3)), np.zeros((2, 3)))  # one accelerometer sample
+    with pytest.raises(sc.FrameError):
+        enc.encode_gyro_accel(0, 0, np.zeros((1, 3)), [np.nan, 0.0, 0.0])
     with pytest.raises(sc.SpeedcoreError):
         enc.encode_status(0, 0, battery_mv=70_000)
     with pytest.raises(sc.FrameError):

@@ -1,7 +1,7 @@
 //! Python binding of the estimators (speedcore::{noise, bias_init, kalman_rate, rls_rate, odometry}): type and
 //! error conversion only. Contract: python/inertial_gateway/speedcore.pyi. Batch calls take array-likes
 //! (float64 arrays without a copy), run the loop with the GIL released when the batch is long, and return new
-//! float64 arrays.
+//! float64 arrays; the rate filters also fill arrays the caller passes (`out=`, numpy's convention).
 
 use numpy::ndarray::Array2;
 use numpy::{
@@ -17,7 +17,7 @@ use speedcore::odometry::{self, AxleAxis, DeadReckoning};
 use speedcore::preintegration::{self, StepNoise};
 use speedcore::rls_rate::RlsRate;
 
-use crate::arrays::{maybe_detach, rows3, slice1};
+use crate::arrays::{maybe_detach, new_cols, out_cols, rows3, slice1, touch_ahead, write_col};
 use crate::errors::{to_py, ParameterError};
 
 // The text signature of KalmanRate.steady_state_gain writes this default out.
@@ -42,20 +42,32 @@ fn vec3(name: &str, a: &Arr1<'_>) -> PyResult<[f64; 3]> {
     Ok([v[0], v[1], v[2]])
 }
 
-/// A rate filter's batch `process` on a numpy column (GIL released for large batches): (omega, bias) columns.
+/// A rate filter's batch `process` on a numpy column (GIL released for large batches, pages touched ahead on
+/// a second thread for very large ones): fills the caller's `out=(omega, bias)` columns, or two new ones
+/// sharing one allocation, and returns them.
 fn process_rate<'py>(
     py: Python<'py>,
     z_rad_s: &Arr1<'py>,
-    run: impl FnOnce(&[f64], &mut [f64], &mut [f64]) -> speedcore::Result<()> + Send,
+    out: Option<&Bound<'py, PyAny>>,
+    run: impl FnMut(&[f64], &mut [f64], &mut [f64]) -> speedcore::Result<()> + Send,
 ) -> PyResult<Cols2<'py>> {
     let z = slice1(z_rad_s);
     let z: &[f64] = &z;
-    let (w, b) = maybe_detach(py, z.len(), move || {
-        let (mut w, mut b) = (vec![0.0; z.len()], vec![0.0; z.len()]);
-        run(z, &mut w, &mut b).map(|_| (w, b))
-    })
-    .map_err(to_py)?;
-    Ok((PyArray1::from_vec(py, w), PyArray1::from_vec(py, b)))
+    let [w, b] = match out {
+        Some(out) => out_cols(out, ["omega_rad_s", "bias_rad_s"], z.len())?,
+        None => new_cols(py, z.len())?,
+    };
+    if z.is_empty() {
+        return Ok((w, b)); // nothing to write (and empty views of one buffer would look aliased)
+    }
+    let (mut w_rw, mut b_rw) = (
+        write_col("out[0] (omega_rad_s)", &w)?,
+        write_col("out[1] (bias_rad_s)", &b)?,
+    );
+    let (w_s, b_s) = (w_rw.as_slice_mut()?, b_rw.as_slice_mut()?);
+    maybe_detach(py, z.len(), move || touch_ahead(z, w_s, b_s, run)).map_err(to_py)?;
+    drop((w_rw, b_rw));
+    Ok((w, b))
 }
 
 // ------------------------------------------------------------------------------------------------ GyroNoise
@@ -319,10 +331,18 @@ impl PyKalmanRate {
         self.inner.update(z_rad_s)
     }
 
-    /// Batch; returns (omega_rad_s, bias_rad_s) after each sample.
-    fn process<'py>(&mut self, py: Python<'py>, z_rad_s: Arr1<'py>) -> PyResult<Cols2<'py>> {
+    /// Batch; returns (omega_rad_s, bias_rad_s) after each sample, in ``out`` if given.
+    #[pyo3(signature = (z_rad_s, *, out = None))]
+    fn process<'py>(
+        &mut self,
+        py: Python<'py>,
+        z_rad_s: Arr1<'py>,
+        out: Option<Bound<'py, PyAny>>,
+    ) -> PyResult<Cols2<'py>> {
         let inner = &mut self.inner;
-        process_rate(py, &z_rad_s, move |z, w, b| inner.process(z, w, b))
+        process_rate(py, &z_rad_s, out.as_ref(), move |z, w, b| {
+            inner.process(z, w, b)
+        })
     }
 
     /// Sets the bias, keeping omega + b (the rate estimate moves by the opposite amount).
@@ -354,10 +374,18 @@ impl PyRlsRate {
         self.inner.update(z_rad_s)
     }
 
-    /// Batch; returns (omega_rad_s, bias_rad_s) after each sample.
-    fn process<'py>(&mut self, py: Python<'py>, z_rad_s: Arr1<'py>) -> PyResult<Cols2<'py>> {
+    /// Batch; returns (omega_rad_s, bias_rad_s) after each sample, in ``out`` if given.
+    #[pyo3(signature = (z_rad_s, *, out = None))]
+    fn process<'py>(
+        &mut self,
+        py: Python<'py>,
+        z_rad_s: Arr1<'py>,
+        out: Option<Bound<'py, PyAny>>,
+    ) -> PyResult<Cols2<'py>> {
         let inner = &mut self.inner;
-        process_rate(py, &z_rad_s, move |z, w, b| inner.process(z, w, b))
+        process_rate(py, &z_rad_s, out.as_ref(), move |z, w, b| {
+            inner.process(z, w, b)
+        })
     }
 
     /// Replaces the static bias used to correct the model-predicted rate.

@@ -234,7 +234,7 @@ impl PyOdometryPipeline {
     #[pyo3(signature = (
         left, right, track_width_m, yaw_source = "differential", speed_noise_m_s_rthz = 0.003,
         relative_scale_sigma = 0.01, yaw_gain_sigma = 0.05, scale_time_s = 600.0, error_correlation_s = 1.0,
-        min_speed_m_s = 1.0
+        min_speed_m_s = 1.0, inplane_offset_rad_s = 0.0
     ))]
     #[allow(clippy::too_many_arguments)]
     fn new(
@@ -248,6 +248,7 @@ impl PyOdometryPipeline {
         scale_time_s: f64,
         error_correlation_s: f64,
         min_speed_m_s: f64,
+        inplane_offset_rad_s: f64,
     ) -> PyResult<Self> {
         let source: YawSource = yaw_source.parse().map_err(to_py)?;
         let heading = HeadingSettings {
@@ -258,6 +259,7 @@ impl PyOdometryPipeline {
             scale_time_s,
             error_correlation_s,
             min_speed_m_s,
+            inplane_offset_rad_s,
         };
         let inner = OdometryPipeline::with_heading(
             left.inner.clone(),

@@ -10,8 +10,8 @@ use pyo3::types::{PyBytes, PyDict, PyList};
 use speedcore::decoder::{Event, FrameDecoder as Decoder, Samples, Stats};
 use speedcore::encoder::{self, FrameEncoder as Encoder};
 use speedcore::protocol::{
-    NodeStatus, ReceiverStatus, ACCEL_FULL_SCALES, GYRO_FULL_SCALES, MAX_GYRO_SAMPLES,
-    OUTPUT_DATA_RATES, PROTOCOL_VERSION,
+    NodeStatus, ReceiverStatus, ACCEL_FULL_SCALES, GYRO_FULL_SCALES, MAX_GYRO_ACCEL_SAMPLES,
+    MAX_GYRO_SAMPLES, OUTPUT_DATA_RATES, PROTOCOL_VERSION,
 };
 
 use crate::arrays::DETACH_MIN_BYTES;
@@ -103,7 +103,7 @@ impl PyFrameDecoder {
         let (inner, samples) = (&mut self.inner, &mut self.samples);
         samples.clear();
         with_bytes(data, &mut self.scratch, |bytes| {
-            // At most 4 samples per 41-byte frame: reserving len / 10 means no reallocation while decoding.
+            // At most 4 samples per frame of 28..41 bytes: reserving len / 10 means no reallocation while decoding.
             samples.reserve(bytes.len() / 10 + 1);
             if bytes.len() >= DETACH_MIN_BYTES {
                 py.detach(|| inner.feed(bytes, samples));
@@ -260,6 +260,31 @@ impl PyFrameEncoder {
         Ok(PyBytes::new(py, frame.as_bytes()))
     }
 
+    /// One GYRO_ACCEL packet: 1..3 gyro samples and the accelerometer sample taken with the first (shape (3,)
+    /// or (1, 3)), framed. Quantised and saturated like `encode`. Advances seq.
+    fn encode_gyro_accel<'py>(
+        &mut self,
+        py: Python<'py>,
+        t_node_us: i64,
+        rx_t_us: i64,
+        gyro_rad_s: PyArrayLikeDyn<'py, f64, AllowTypeChange>,
+        accel_m_s2: PyArrayLikeDyn<'py, f64, AllowTypeChange>,
+    ) -> PyResult<Bound<'py, PyBytes>> {
+        let gyro = rows3("gyro_rad_s", &gyro_rad_s)?;
+        let accel = rows3("accel_m_s2", &accel_m_s2)?;
+        let [accel] = accel[..] else {
+            return Err(FrameError::new_err(format!(
+                "accel_m_s2 must be one sample, shape (3,) or (1, 3), got {} rows",
+                accel.len()
+            )));
+        };
+        let frame = self
+            .inner
+            .encode_gyro_accel(micros_u32(t_node_us), micros_u32(rx_t_us), &gyro, &accel)
+            .map_err(to_py)?;
+        Ok(PyBytes::new(py, frame.as_bytes()))
+    }
+
     /// A STATUS packet, framed. Advances seq.
     #[allow(clippy::too_many_arguments)]
     #[pyo3(signature = (t_node_us, rx_t_us, battery_mv, reset_count = 0, reset_cause = 0, sensor_id = 0x69,
@@ -348,6 +373,7 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     tables.set_item("ACCEL_FULL_SCALES", ACCEL_FULL_SCALES.to_vec())?;
     tables.set_item("OUTPUT_DATA_RATES", OUTPUT_DATA_RATES.to_vec())?;
     tables.set_item("MAX_GYRO_SAMPLES", MAX_GYRO_SAMPLES)?;
+    tables.set_item("MAX_GYRO_ACCEL_SAMPLES", MAX_GYRO_ACCEL_SAMPLES)?;
     m.add("PROTOCOL_TABLES", tables)?;
     m.add_class::<PyFrameDecoder>()?;
     m.add_class::<PyFrameEncoder>()?;

@@ -752,7 +752,11 @@ mod tests {
                     .unwrap()
                     .as_bytes(),
             );
-            truth.extend(g.into_iter().enumerate().map(|(i, g)| (g, (i == 0).then_some(a))));
+            truth.extend(
+                g.into_iter()
+                    .enumerate()
+                    .map(|(i, g)| (g, (i == 0).then_some(a))),
+            );
         }
         let (dec, out, events) = decode(&bytes);
         assert!(events.is_empty());

@@ -288,7 +288,10 @@ impl FrameEncoder {
         let width = |i: usize| if ptype.has_accel(i) { 6 } else { 3 };
         if ptype == PacketType::Status
             || !(1..=max).contains(&counts.len())
-            || counts.iter().enumerate().any(|(i, row)| row.len() != width(i))
+            || counts
+                .iter()
+                .enumerate()
+                .any(|(i, row)| row.len() != width(i))
         {
             return Err(Error::Frame(format!(
                 "{ptype:?} packet needs 1..{max} rows of counts (6 where the sample has an accelerometer, else 3)"
@@ -364,20 +367,25 @@ mod tests {
             .encode(0, 0, &[[0.0; 3]; 2], Some(&[[0.0; 3]; 1]))
             .is_err());
         assert!(e.encode(0, 0, &[[f64::NAN, 0.0, 0.0]], None).is_err());
-        assert!(e
-            .encode_counts(0, 0, PacketType::Gyro, &[&[1, 2]])
-            .is_err());
+        assert!(e.encode_counts(0, 0, PacketType::Gyro, &[&[1, 2]]).is_err());
         assert!(e
             .encode_counts(0, 0, PacketType::GyroAccel, &[&[1, 2, 3]])
             .is_err());
         assert!(e
-            .encode_counts(0, 0, PacketType::GyroAccel, &[&[1, 2, 3, 4, 5, 6], &[1, 2, 3, 4, 5, 6]])
+            .encode_counts(
+                0,
+                0,
+                PacketType::GyroAccel,
+                &[&[1, 2, 3, 4, 5, 6], &[1, 2, 3, 4, 5, 6]]
+            )
             .is_err());
         assert!(e
             .encode_counts(0, 0, PacketType::Status, &[&[1, 2, 3]])
             .is_err());
         assert!(e.encode_gyro_accel(0, 0, &[], &[0.0; 3]).is_err());
-        assert!(e.encode_gyro_accel(0, 0, &[[0.0; 3]; 4], &[0.0; 3]).is_err());
+        assert!(e
+            .encode_gyro_accel(0, 0, &[[0.0; 3]; 4], &[0.0; 3])
+            .is_err());
         assert!(e
             .encode_gyro_accel(0, 0, &[[0.0; 3]], &[f64::NAN, 0.0, 0.0])
             .is_err());

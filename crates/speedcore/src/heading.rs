@@ -77,6 +77,10 @@ pub struct HeadingSettings {
     pub error_correlation_s: f64,
     /// The fit is updated only while the vehicle rolls faster than this, m/s (> 0).
     pub min_speed_m_s: f64,
+    /// A constant offset of the wheels' in-plane yaw rates, rad/s (finite), taken out of each (eq. I23): the gyros'
+    /// g-sensitivity to gravity turning with up reads as a constant yaw rate while rolling, which only GPS shows
+    /// (the self-calibration's ``yaw_rate_offset_rad_s``, docs/calibration.md eq. C7).
+    pub inplane_offset_rad_s: f64,
 }
 
 impl HeadingSettings {
@@ -90,6 +94,7 @@ impl HeadingSettings {
             scale_time_s: 600.0,
             error_correlation_s: 1.0,
             min_speed_m_s: 1.0,
+            inplane_offset_rad_s: 0.0,
         }
     }
 
@@ -100,6 +105,12 @@ impl HeadingSettings {
         positive("scale_time_s", self.scale_time_s)?;
         positive("error_correlation_s", self.error_correlation_s)?;
         positive("min_speed_m_s", self.min_speed_m_s)?;
+        if !self.inplane_offset_rad_s.is_finite() {
+            return Err(crate::Error::Parameter(format!(
+                "inplane_offset_rad_s: must be finite, got {}",
+                self.inplane_offset_rad_s
+            )));
+        }
         Ok(())
     }
 }
@@ -262,7 +273,7 @@ impl HeadingFilter {
                 && y.variance_rad2_s2.is_finite()
             {
                 w_sum += 1.0 / y.variance_rad2_s2;
-                wr_sum += y.rate_rad_s / y.variance_rad2_s2;
+                wr_sum += (y.rate_rad_s - self.s.inplane_offset_rad_s) / y.variance_rad2_s2; // eq. I23
             }
         }
         let ip = (w_sum > 0.0).then(|| YawRate {

@@ -577,7 +577,7 @@ impl InPlaneYaw {
         let g = self.to_c(gyro_rad_s);
         let gc = g - self.bias - self.leak * omega;
         let proj = gc * up.conj();
-        let q = (self.leak * up.conj()).re; // eq. I11a
+        let q = (self.leak * up.conj()).re; // q of eq. I2
         let rolling = omega.abs() > self.s.min_rolling_rate_rad_s && self.locked;
         if rolling {
             // eq. I13: the component across up carries no yaw: its power is the noise
@@ -894,10 +894,12 @@ mod tests {
         moving: Vec<bool>,
     }
 
-    /// A wheel rolling on a car (model of docs/inplane.md, eqs. I2-I5): 5 s standstill, then speed varying
-    /// 1-6 m/s with a standstill every 40 s, yaw rate a sine while moving. The sensor's axle axis is `axis`;
-    /// tilt `tilt_deg` towards in-plane angle 40 deg, mount `mount_m` at -20 deg, in-plane gyro bias
-    /// (0.03, -0.02) rad/s, accelerometer bias (0.1, -0.05) m/s^2, axle bias 0.005 rad/s.
+    /// A wheel rolling on a car (model of docs/inplane.md, eqs. I2-I5, in 3-D): 5 s standstill, then speed
+    /// varying 1-6 m/s with a standstill every 40 s, yaw rate a sine while moving. The sensor's axle axis is
+    /// `axis`; tilt `tilt_deg` towards in-plane angle 40 deg: the true axle is `(sin(tilt) d, cos(tilt))` (in-plane,
+    /// axle component), world up turns about it in the true wheel plane and so has an axle component (eq. I2).
+    /// Mount `mount_m` at -20 deg (in the true wheel plane), in-plane gyro bias (0.03, -0.02) rad/s,
+    /// accelerometer bias (0.1, -0.05) m/s^2, axle bias 0.005 rad/s.
     fn drive(
         axis: AxleAxis,
         duration_s: f64,
@@ -912,7 +914,20 @@ mod tests {
         let dt = 1.0 / FS_HZ;
         let (r_roll, tilt) = (0.3, tilt_deg.to_radians());
         let leak_dir = C64::from_polar(1.0, 40f64.to_radians());
-        let p = C64::from_polar(mount_m, -20f64.to_radians());
+        // 3-D vectors as (in-plane, axle component); the true axle and an orthonormal basis of the wheel plane
+        let (st, ct) = (tilt.sin(), tilt.cos());
+        let axle = (leak_dir * st, ct);
+        let (ea, eb) = ((leak_dir * ct, -st), (leak_dir * C64::i(), 0.0));
+        let cross = |u: (C64, f64), v: (C64, f64)| -> (C64, f64) {
+            let (u, v) = ([u.0.re, u.0.im, u.1], [v.0.re, v.0.im, v.1]);
+            (
+                C64::new(u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2]),
+                u[0] * v[1] - u[1] * v[0],
+            )
+        };
+        let p_ip = C64::from_polar(mount_m, -20f64.to_radians());
+        let p = (p_ip, -(p_ip * axle.0.conj()).re / ct); // orthogonal to the true axle
+        let tangential = cross(axle, p);
         let (b, beta) = (C64::new(0.03, -0.02), C64::new(0.1, -0.05));
         let speed = |t: f64| -> f64 {
             let tm = t - 5.0;
@@ -928,7 +943,7 @@ mod tests {
             yaw_rate_rad_s: Vec::new(),
             moving: Vec::new(),
         };
-        let mut theta = 1.0;
+        let mut theta: f64 = 1.0;
         for k in 0..n {
             let t = k as f64 * dt;
             let v = speed(t);
@@ -939,14 +954,19 @@ mod tests {
             } else {
                 0.0
             };
-            let up = C64::from_polar(1.0, theta);
-            let gin = b + up * yaw + leak_dir * (w_true * tilt.sin()); // eqs. I2, I5
-            let ain = (C64::new(GRAVITY_M_S2, r_roll * alpha)) * up
-                + C64::new(-w_true * w_true, alpha) * p
-                + beta; // eqs. I3, I4
+            // up and forward (axle x up) in the true wheel plane
+            let up = (ea.0 * theta.cos() + eb.0 * theta.sin(), ea.1 * theta.cos());
+            let fwd = cross(axle, up);
+            // gyro: wheel rate about the true axle plus yaw rate about up (eqs. I2, I5)
+            let gin = b + axle.0 * w_true + up.0 * yaw;
+            let g_ax = axle.1 * w_true + up.1 * yaw + 0.005;
+            // accelerometer: gravity reaction, longitudinal, centripetal and tangential terms (eqs. I3, I4)
+            let ain = up.0 * GRAVITY_M_S2 + fwd.0 * (r_roll * alpha) - p.0 * (w_true * w_true)
+                + tangential.0 * alpha
+                + beta;
             let mut gs = [0.0; 3];
             let mut acc = [0.0; 3];
-            gs[i_ax] = sign * (w_true * tilt.cos() + 0.005);
+            gs[i_ax] = sign * g_ax;
             gs[i1] = gin.re;
             gs[i2] = gin.im;
             acc[i_ax] = 0.3 * rng.normal();
@@ -1031,6 +1051,30 @@ mod tests {
         }
         let nees = z2 / cnt;
         assert!(nees > 0.3 && nees < 3.0, "{nees}");
+    }
+
+    #[test]
+    fn a_tilted_sensor_gives_the_yaw_rate_at_unit_gain() {
+        // Up is orthogonal to the true axle, so it leaves the sensor's plane by up to the tilt: the in-plane
+        // projection alone (minus the leak) reads the yaw rate sqrt(1 + q^2) times, 1 + tan^2(tilt) / 4 on average
+        // (0.19 % at 5 deg). Eq. I11 projects on up in 3-D.
+        for (axis, tilt_deg) in [(AxleAxis::PlusZ, 5.0), (AxleAxis::MinusX, 8.0)] {
+            let (_, y, _, truth) = run(axis, tilt_deg, 0.15);
+            let n0 = (60.0 * FS_HZ) as usize;
+            let (mut yt, mut tt) = (0.0, 0.0);
+            for i in n0..y.len() {
+                if truth.moving[i] {
+                    yt += y[i] * truth.yaw_rate_rad_s[i];
+                    tt += truth.yaw_rate_rad_s[i].powi(2);
+                }
+            }
+            let gain_error = yt / tt - 1.0;
+            let in_plane_only = f64::to_radians(tilt_deg).tan().powi(2) / 4.0;
+            assert!(
+                gain_error.abs() < 0.2 * in_plane_only,
+                "{axis} {tilt_deg} deg: {gain_error} (in-plane projection: {in_plane_only})"
+            );
+        }
     }
 
     #[test]

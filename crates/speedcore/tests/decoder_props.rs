@@ -15,7 +15,7 @@ use proptest::prelude::*;
 use proptest::test_runner::{Config, RngSeed};
 use speedcore::decoder::{Event, FrameDecoder, Samples, Stats};
 use speedcore::encoder::{encode_receiver_status, FrameEncoder};
-use speedcore::protocol::{Cfg, NodeStatus, ReceiverStatus};
+use speedcore::protocol::{Cfg, NodeStatus, PacketType, ReceiverStatus};
 
 fn decode_chunks(chunks: &[&[u8]]) -> (Samples, Vec<Event>, Stats, usize) {
     let mut dec = FrameDecoder::new();
@@ -75,10 +75,10 @@ fn split<'a>(data: &'a [u8], cuts: &[usize]) -> Vec<&'a [u8]> {
 /// One packet of the generated streams.
 #[derive(Debug, Clone)]
 enum Op {
-    /// GYRO (rows of 3) or IMU (rows of 6) counts.
+    /// GYRO (rows of 3), IMU (rows of 6) or GYRO_ACCEL (a row of 6, then rows of 3) counts.
     Data {
         node: u8,
-        imu: bool,
+        ptype: PacketType,
         rows: Vec<Vec<i16>>,
     },
     Status {
@@ -101,8 +101,15 @@ fn op() -> impl Strategy<Value = Op> {
     let row3 = prop::collection::vec(any::<i16>(), 3);
     let row6 = prop::collection::vec(any::<i16>(), 6);
     prop_oneof![
-        8 => (0..3u8, prop::collection::vec(row3, 1..=4)).prop_map(|(node, rows)| Op::Data { node, imu: false, rows }),
-        3 => (0..3u8, prop::collection::vec(row6, 1..=2)).prop_map(|(node, rows)| Op::Data { node, imu: true, rows }),
+        8 => (0..3u8, prop::collection::vec(row3.clone(), 1..=4))
+            .prop_map(|(node, rows)| Op::Data { node, ptype: PacketType::Gyro, rows }),
+        3 => (0..3u8, prop::collection::vec(row6.clone(), 1..=2))
+            .prop_map(|(node, rows)| Op::Data { node, ptype: PacketType::Imu, rows }),
+        6 => (0..3u8, row6, prop::collection::vec(row3, 0..=2)).prop_map(|(node, first, rest)| Op::Data {
+            node,
+            ptype: PacketType::GyroAccel,
+            rows: std::iter::once(first).chain(rest).collect(),
+        }),
         1 => (0..3u8, 0..4u16).prop_map(|(node, reset_count)| Op::Status { node, reset_count }),
         1 => any::<u32>().prop_map(|uptime_ms| Op::Receiver { uptime_ms }),
         1 => (0..3u8, -70..40i32).prop_map(|(node, by)| Op::SeqJump { node, by }),
@@ -125,10 +132,12 @@ fn encode_ops(ops: &[Op], t0: u32) -> Vec<Vec<u8>> {
     for op in ops {
         rx_us = rx_us.wrapping_add(1200);
         let f = match op {
-            Op::Data { node, imu, rows } => {
+            Op::Data { node, ptype, rows } => {
                 let n = usize::from(*node);
                 let rows: Vec<&[i16]> = rows.iter().map(|r| &r[..]).collect();
-                let f = encs[n].encode_counts(t_us[n], rx_us, *imu, &rows).unwrap();
+                let f = encs[n]
+                    .encode_counts(t_us[n], rx_us, *ptype, &rows)
+                    .unwrap();
                 t_us[n] = t_us[n].wrapping_add(602 * rows.len() as u32);
                 f.as_bytes().to_vec()
             }
@@ -222,6 +231,63 @@ proptest! {
     }
 }
 
+/// A RADIO frame around any body (no length check: the decoder's packet checks are the subject).
+fn radio_frame_raw(rx_t_us: u32, packet: &[u8]) -> Vec<u8> {
+    let mut raw = vec![0x01u8];
+    raw.extend_from_slice(&rx_t_us.to_le_bytes());
+    raw.extend_from_slice(packet);
+    let crc = speedcore::crc::crc16_ccitt(&raw);
+    raw.extend_from_slice(&crc.to_le_bytes());
+    let mut enc = vec![0u8; raw.len() + raw.len() / 254 + 2];
+    let n = speedcore::cobs::encode(&raw, &mut enc).unwrap();
+    enc.truncate(n);
+    enc.push(0);
+    enc
+}
+
+proptest! {
+    #![proptest_config(Config { cases: 512, failure_persistence: None, ..Config::default() })]
+
+    /// Valid frames around radio packets of every type code and any length 0..=36 with arbitrary contents: never
+    /// a panic; a packet is decoded exactly when its length fits its type (GYRO_ACCEL: 20, 26, 32 bytes); its
+    /// samples carry the accelerometer where the type has one (GYRO_ACCEL: the first sample) and NaN elsewhere.
+    #[test]
+    fn radio_packets_of_any_type_and_length(packets in prop::collection::vec(
+            (0..4u8, 0..2u8, 0..=36usize, prop::collection::vec(any::<u8>(), 36)), 1..60)) {
+        let mut stream = Vec::new();
+        let mut want_samples = 0usize;
+        let mut want_bad = 0u64;
+        let mut kinds = Vec::new();
+        for (k, (ptype, node, len, body)) in packets.iter().enumerate() {
+            let mut p = body[..*len].to_vec();
+            if p.len() >= 8 {
+                p[0] = (1 << 6) | (ptype << 4) | node;
+                p[1..3].copy_from_slice(&(k as u16).to_le_bytes()); // unique, increasing seq: no duplicates
+                p[3..7].copy_from_slice(&(1000 + 2000 * k as u32).to_le_bytes());
+                p[7] = (p[7] & !7) | 4;
+            }
+            stream.extend(radio_frame_raw(5000 + 2000 * k as u32, &p));
+            let ty = PacketType::from_code(*ptype).unwrap();
+            match (p.len() >= 8).then(|| ty.samples_in(p.len())).flatten() {
+                Some(n) => {
+                    want_samples += n;
+                    kinds.extend((0..n).map(|i| ty.has_accel(i)));
+                }
+                None => want_bad += 1,
+            }
+        }
+        let (out, _, st, pending) = decode_chunks(&[&stream]);
+        check_counters(&st, &out, pending, stream.len());
+        prop_assert_eq!(st.frames_ok, packets.len() as u64);
+        prop_assert_eq!(st.bad_packets, want_bad);
+        prop_assert_eq!(out.len(), want_samples);
+        for (a, has) in out.accel_m_s2.iter().zip(&kinds) {
+            prop_assert_eq!(a.iter().all(|v| v.is_finite()), *has);
+            prop_assert_eq!(a.iter().all(|v| v.is_nan()), !*has);
+        }
+    }
+}
+
 // ------------------------------------------------------------------------------------------ damage
 
 /// A data packet as encoded: what a decoder must reproduce exactly.
@@ -257,19 +323,19 @@ fn packets_of(out: &Samples) -> Vec<Packet> {
 }
 
 /// A stream of data packets from two nodes with unique (node, seq); returns the frames and the packets.
-fn data_stream(rows: &[(u8, bool, Vec<Vec<i16>>)]) -> (Vec<Vec<u8>>, Vec<Packet>) {
+fn data_stream(rows: &[(u8, PacketType, Vec<Vec<i16>>)]) -> (Vec<Vec<u8>>, Vec<Packet>) {
     let mut frames = Vec::new();
     let mut packets = Vec::new();
     let mut encs: Vec<FrameEncoder> = (0..2u8)
         .map(|n| FrameEncoder::new(n, 2000, 16, 1660).unwrap())
         .collect();
     let mut t = [1_000u32, 2_000];
-    for (k, (node, imu, r)) in rows.iter().enumerate() {
+    for (k, (node, ptype, r)) in rows.iter().enumerate() {
         let n = usize::from(*node);
         let refs: Vec<&[i16]> = r.iter().map(|x| &x[..]).collect();
         let seq = encs[n].seq();
         let f = encs[n]
-            .encode_counts(t[n], 10_000 + 1200 * k as u32, *imu, &refs)
+            .encode_counts(t[n], 10_000 + 1200 * k as u32, *ptype, &refs)
             .unwrap();
         t[n] += 602 * r.len() as u32;
         frames.push(f.as_bytes().to_vec());
@@ -279,6 +345,11 @@ fn data_stream(rows: &[(u8, bool, Vec<Vec<i16>>)]) -> (Vec<Vec<u8>>, Vec<Packet>
         dec.feed(f.as_bytes(), &mut out);
         let p = packets_of(&out).pop().unwrap();
         assert_eq!((p.node, p.seq, p.gyro.len()), (*node, seq, r.len()));
+        // the accelerometer exactly on the samples whose row has one (NaN elsewhere)
+        for (i, row) in r.iter().enumerate() {
+            let finite = p.accel[i].iter().all(|&b| f64::from_bits(b).is_finite());
+            assert_eq!(finite, row.len() == 6, "{ptype:?} sample {i}");
+        }
         packets.push(p);
     }
     (frames, packets)
@@ -394,12 +465,15 @@ fn check_damage(
     (frames.len() - intact.len(), intact.len())
 }
 
-fn rows_strategy() -> impl Strategy<Value = Vec<(u8, bool, Vec<Vec<i16>>)>> {
+fn rows_strategy() -> impl Strategy<Value = Vec<(u8, PacketType, Vec<Vec<i16>>)>> {
     let row = |w: usize| prop::collection::vec(any::<i16>(), w);
     prop::collection::vec(
         prop_oneof![
-            3 => (0..2u8, prop::collection::vec(row(3), 1..=4)).prop_map(|(n, r)| (n, false, r)),
-            1 => (0..2u8, prop::collection::vec(row(6), 1..=2)).prop_map(|(n, r)| (n, true, r)),
+            3 => (0..2u8, prop::collection::vec(row(3), 1..=4)).prop_map(|(n, r)| (n, PacketType::Gyro, r)),
+            1 => (0..2u8, prop::collection::vec(row(6), 1..=2)).prop_map(|(n, r)| (n, PacketType::Imu, r)),
+            2 => (0..2u8, row(6), prop::collection::vec(row(3), 0..=2)).prop_map(|(n, first, rest)| {
+                (n, PacketType::GyroAccel, std::iter::once(first).chain(rest).collect())
+            }),
         ],
         2..40,
     )

@@ -3,7 +3,7 @@
 
 use speedcore::decoder::{Event, FrameDecoder, Samples};
 use speedcore::encoder::{encode_receiver_status, FrameEncoder};
-use speedcore::protocol::{Cfg, NodeStatus, ReceiverStatus};
+use speedcore::protocol::{Cfg, NodeStatus, PacketType, ReceiverStatus};
 
 const VECTORS: &str = include_str!(concat!(
     env!("CARGO_MANIFEST_DIR"),
@@ -15,7 +15,7 @@ struct Vector {
     name: String,
     /// TYPE NODE SEQ T_US CFG RX_T_US
     radio: Option<[u64; 6]>,
-    /// rows of 3 (g) or 6 (i) raw counts
+    /// rows of 3 (g) or 6 (i: with the accelerometer; IMU every row, GYRO_ACCEL the first) raw counts
     samples: Vec<Vec<i16>>,
     status: Option<Vec<u64>>,
     rxstatus: Option<Vec<u64>>,
@@ -87,9 +87,13 @@ fn receiver_status(f: &[u64]) -> ReceiverStatus {
 #[test]
 fn file_has_all_kinds() {
     let v = parse();
-    assert_eq!(v.len(), 8);
-    assert!(v.iter().any(|v| v.radio.is_some_and(|r| r[0] == 0)));
-    assert!(v.iter().any(|v| v.radio.is_some_and(|r| r[0] == 1)));
+    assert_eq!(v.len(), 11);
+    for t in 0..4 {
+        assert!(v.iter().any(|v| v.radio.is_some_and(|r| r[0] == t)));
+    }
+    assert!(v
+        .iter()
+        .any(|v| v.radio.is_some_and(|r| r[0] == 3) && v.samples.len() == 3));
     assert!(v.iter().any(|v| v.status.is_some()));
     assert!(v.iter().any(|v| v.rxstatus.is_some()));
     assert!(v
@@ -131,19 +135,24 @@ fn encoder_reproduces_every_frame() {
                         .filter(|s| s.len() == 6)
                         .map(|s| [3, 4, 5].map(|k| f64::from(s[k]) * acs))
                         .collect();
-                    let si = enc
-                        .encode(
+                    let ptype = PacketType::from_code(ptype as u8).unwrap();
+                    let si = if ptype == PacketType::GyroAccel {
+                        assert_eq!(accel.len(), 1, "{}", v.name);
+                        enc.encode_gyro_accel(t_us as u32, rx as u32, &gyro, &accel[0])
+                    } else {
+                        enc.encode(
                             t_us as u32,
                             rx as u32,
                             &gyro,
-                            (ptype == 1).then_some(&accel[..]),
+                            (ptype == PacketType::Imu).then_some(&accel[..]),
                         )
-                        .unwrap();
+                    }
+                    .unwrap();
                     // And from raw counts.
                     enc.set_seq(seq as u16);
                     let rows: Vec<&[i16]> = v.samples.iter().map(|s| &s[..]).collect();
                     let raw = enc
-                        .encode_counts(t_us as u32, rx as u32, ptype == 1, &rows)
+                        .encode_counts(t_us as u32, rx as u32, ptype, &rows)
                         .unwrap();
                     assert_eq!(si.as_bytes(), raw.as_bytes(), "{}", v.name);
                     Ok(si)
@@ -216,7 +225,9 @@ fn decoder_decodes_every_frame() {
                     "{} sample {i}",
                     v.name
                 );
-                if ptype == 1 {
+                if s.len() == 6 {
+                    // IMU: every sample; GYRO_ACCEL: the first
+                    assert!(ptype == 1 || (ptype == 3 && i == 0), "{}", v.name);
                     assert_eq!(
                         out.accel_m_s2[i][k],
                         f64::from(s[3 + k]) * acs,

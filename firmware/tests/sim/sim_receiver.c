@@ -4,7 +4,7 @@
  * CSN on PB2, CE on PB1), and two simulated wheel nodes whose own fake radios (configured by the real
  * drivers/nrf24.c, compiled for the host) transmit to it over a fake air: packets at the wheel nodes' real rate
  * (GYRO_ACCEL, 3 gyro samples and one accelerometer sample each at 1660 Hz: 553 packets/s a node, 1107 together;
- * node 1 sends every fifth packet as a 4-sample GYRO packet, as firmware 1 did), 31 % of first attempts lost
+ * node 1 sends every twentieth packet as a 4-sample GYRO packet, as firmware 1 did), 31 % of first attempts lost
  * (collisions, docs/protocol.md section 4) and retried after ARD, no ACK while the receiver's RX FIFO is full,
  * deliberate sequence gaps, STATUS packets each second.
  * The UART output is captured byte by byte. Time is simulated (bounded by SIM_SECONDS), not wall time.
@@ -101,7 +101,7 @@ static void node_step(sim_node_t *n, uint64_t now)
     for (;;) {
         /* the packet's last sample is in: the node sends it (after its FIFO read, ~150 us, with jitter) */
         int16_t g[4][3], a[3];
-        unsigned i, w, ns = n->id == 1 && n->packets % 5 == 4 ? 4u : 3u;
+        unsigned i, w, ns = n->id == 1 && n->packets % 20 == 19 ? 4u : 3u;
         if ((double)now < n->next_sample_ns + (ns - 1) * n->dt_ns) break;
         for (i = 0; i < ns; i++) {
             for (w = 0; w < 3; w++) g[i][w] = (int16_t)(uint16_t)rnd();

@@ -7,8 +7,13 @@ with pynmeagps) or VectorNav ASCII (``$VNINS``). A reader (the daemon, with real
 
 What the wheel stream carries, from the `model.SimulatedDrive`:
 
-- GYRO packets of 4 samples per node, in send order; the node's ``t_us`` is its own ``micros()`` (random offset,
-  drift of tens of ppm, wrapping u32) at the first sample; ``rx_t_us`` the receiver's ``micros()`` at arrival.
+- GYRO_ACCEL packets per node (what the wheel-node firmware sends by default, docs/protocol.md): 3 gyro samples and
+  the drive's accelerometer sample at the first, so the accelerometer comes at a third of the gyro rate (553 Hz at
+  1660 Hz); or, with ``packets="gyro"``, GYRO packets of 4 gyro samples as firmware 1 sent. In send order; the
+  node's ``t_us`` is its own ``micros()`` (random offset, drift of tens of ppm, wrapping u32) at the first sample;
+  ``rx_t_us`` the receiver's ``micros()`` at arrival. The simulated drive's radio schedule is made for 4-sample
+  packets; `serial_packets` cuts the samples into the packets sent and takes each one's radio delay and loss from
+  the simulated packet its last (delay) or first (loss) sample was in, so loss bursts stay bursts.
 - A node STATUS packet about once a second (battery, cumulative ``tx_failures``), sharing the node's sequence
   counter; a RECEIVER_STATUS frame once a second (uptime, packets received, serial drops).
 - Radio losses: a lost packet is still encoded (so the node's ``seq`` advances) but never written: the host sees
@@ -103,29 +108,74 @@ class PtyPort:
 
 # ============================================================================================== schedule
 
+PACKET_KINDS = ("gyro_accel", "gyro")
+GYRO_ACCEL_SAMPLES = int(speedcore.PROTOCOL_TABLES["MAX_GYRO_ACCEL_SAMPLES"])
+GYRO_SAMPLES = int(speedcore.PROTOCOL_TABLES["MAX_GYRO_SAMPLES"])
+_ASSEMBLY_S = 150e-6  # FIFO read and packet assembly after the packet's last sample (as the drive's model)
+
+
+@dataclass
+class SerialPackets:
+    """One wheel node's data packets as the player sends them (parallel arrays), and where its STATUS packets go."""
+
+    kind: str  # "gyro_accel" or "gyro"
+    first: np.ndarray  # first sample index of each packet
+    n: np.ndarray  # gyro samples in each packet
+    t_arrival: np.ndarray  # arrival at the receiver (drive clock)
+    lost: np.ndarray  # lost on the radio (encoded, so seq advances, but never written)
+    status_after: np.ndarray  # each STATUS packet is sent right after this data packet
+
+
+def serial_packets(drive: SimulatedDrive, kind: str = "gyro_accel") -> list[SerialPackets]:
+    """Every wheel's data packets for the serial stream: 3 samples each (GYRO_ACCEL) or 4 (GYRO, the drive's own
+    radio schedule). A GYRO_ACCEL packet takes the radio delay of the simulated packet its last sample was in and
+    the loss of the one its first sample was in; it cannot arrive before it is assembled nor before the node's
+    previous packet."""
+    if kind not in PACKET_KINDS:
+        raise ValueError(f"packets must be one of {PACKET_KINDS}, got {kind!r}")
+    out = []
+    for ws in drive.wheels:
+        if kind == "gyro":
+            out.append(SerialPackets(kind, ws.pkt_first, ws.pkt_n, ws.pkt_t_arrival, ws.pkt_lost, ws.status_after_pkt))
+            continue
+        m = len(ws.t_true)
+        first = np.arange(0, m, GYRO_ACCEL_SAMPLES, dtype=np.int64)
+        n = np.minimum(GYRO_ACCEL_SAMPLES, m - first)
+        last = first + n - 1
+        # the simulated (4-sample) packet of a sample: the last one whose first sample is at or before it
+        sim_of = np.searchsorted(ws.pkt_first, np.arange(m), side="right") - 1
+        sim_ready = ws.t_true[ws.pkt_first + ws.pkt_n - 1] + _ASSEMBLY_S
+        delay = (ws.pkt_t_arrival - sim_ready)[sim_of[last]]
+        t_ready = ws.t_true[last] + _ASSEMBLY_S
+        t_arr = np.maximum.accumulate(t_ready + np.maximum(delay, 0.0))
+        after = np.clip(np.searchsorted(t_ready, ws.status_t, side="right") - 1, 0, len(first) - 1)
+        out.append(SerialPackets(kind, first, n, t_arr, ws.pkt_lost[sim_of[first]], after))
+    return out
+
 
 @dataclass
 class WheelEvent:
     """The wheel port's emissions in arrival order (parallel arrays)."""
 
     t_arrival: np.ndarray  # drive time the bytes leave the receiver
-    kind: np.ndarray  # 0 GYRO packet, 1 node STATUS, 2 RECEIVER_STATUS
+    kind: np.ndarray  # 0 data packet (GYRO_ACCEL or GYRO), 1 node STATUS, 2 RECEIVER_STATUS
     node: np.ndarray
     index: np.ndarray  # packet / status / receiver-status index
 
 
-def wheel_schedule(drive: SimulatedDrive) -> WheelEvent:
+def wheel_schedule(drive: SimulatedDrive, packets: list[SerialPackets] | None = None) -> WheelEvent:
     """Merge every node's packets (in send order, so each node's ``seq`` is right) and the receiver's status
     frames by arrival time. Lost packets stay in the schedule: the player encodes them (to advance ``seq``) and
-    drops the bytes."""
+    drops the bytes. ``packets``: `serial_packets` (default: GYRO_ACCEL)."""
+    packets = serial_packets(drive) if packets is None else packets
     t_parts, k_parts, n_parts, i_parts, o_parts = [], [], [], [], []
-    for ws in drive.wheels:
-        n_pkt = len(ws.pkt_first)
-        # send order: GYRO packet p, then the STATUS packets sent right after it
+    for ws, sp in zip(drive.wheels, packets, strict=True):
+        n_pkt = len(sp.first)
+        # send order: data packet p, then the STATUS packets sent right after it
         order_pkt = np.arange(n_pkt) * 2.0
-        order_st = ws.status_after_pkt * 2.0 + 1.0 + np.arange(len(ws.status_t)) * 1e-6
+        order_st = sp.status_after * 2.0 + 1.0 + np.arange(len(ws.status_t)) * 1e-6
         order = np.concatenate([order_pkt, order_st])
-        t = np.concatenate([ws.pkt_t_arrival, ws.status_t_arrival])
+        t = np.concatenate([sp.t_arrival, ws.status_t_arrival])
         kind = np.concatenate([np.zeros(n_pkt, int), np.ones(len(ws.status_t), int)])
         idx = np.concatenate([np.arange(n_pkt), np.arange(len(ws.status_t))])
         srt = np.argsort(order, kind="stable")
@@ -320,9 +370,10 @@ class PlayStats:
 
 
 class WheelEncoder:
-    """Turns the wheel schedule into frames with one `speedcore.FrameEncoder` per node."""
+    """Turns the wheel schedule into frames with one `speedcore.FrameEncoder` per node: GYRO_ACCEL packets with the
+    drive's accelerometer at each packet's first sample (or GYRO packets, ``packets`` of kind "gyro")."""
 
-    def __init__(self, drive: SimulatedDrive) -> None:
+    def __init__(self, drive: SimulatedDrive, packets: list[SerialPackets] | None = None) -> None:
         odr = round(drive.rate_hz)
         if odr not in ODR_TABLE_HZ:
             raise ValueError(f"--serial needs a rate from the ODR table {ODR_TABLE_HZ}, got {drive.rate_hz}")
@@ -332,11 +383,12 @@ class WheelEncoder:
         self.drive = drive
         self.speedcore = speedcore
         self.encoders = [speedcore.FrameEncoder(ws.node, gyro_fs, accel_fs, odr) for ws in drive.wheels]
+        self.packets = serial_packets(drive) if packets is None else packets
         rng = np.random.default_rng([drive.seed, 0x5E71A1])
         # per packet: the node's micros() at its first sample (4 us resolution of an Arduino's micros())
         self.t_us = []
-        for ws in drive.wheels:
-            t_first = ws.t_true[ws.pkt_first] + rng.uniform(0, 8e-6, len(ws.pkt_first))
+        for ws, sp in zip(drive.wheels, self.packets, strict=True):
+            t_first = ws.t_true[sp.first] + rng.uniform(0, 8e-6, len(sp.first))
             self.t_us.append((ws.node_us(t_first).astype(np.int64) // 4 * 4) & 0xFFFFFFFF)
         self.tx_failures = [0, 0]
         self.packets_rx = 0
@@ -360,9 +412,14 @@ class WheelEncoder:
         ws = d.wheels[node]
         enc = self.encoders[node]
         if kind == 0:
-            first, n = int(ws.pkt_first[index]), int(ws.pkt_n[index])
-            data = enc.encode(int(self.t_us[node][index]), rx_us, ws.gyro_rad_s[first : first + n])
-            lost = bool(ws.pkt_lost[index])
+            sp = self.packets[node]
+            first, n = int(sp.first[index]), int(sp.n[index])
+            t_us = int(self.t_us[node][index])
+            if sp.kind == "gyro_accel":
+                data = enc.encode_gyro_accel(t_us, rx_us, ws.gyro_rad_s[first : first + n], ws.accel_m_s2[first])
+            else:
+                data = enc.encode(t_us, rx_us, ws.gyro_rad_s[first : first + n])
+            lost = bool(sp.lost[index])
         else:
             t_node = int(ws.node_us(np.array([ws.status_t[index]]))[0])
             data = enc.encode_status(
@@ -393,10 +450,12 @@ def play_drive(
     batch_s: float = 0.01,
     quiet: bool = False,
     stop_event: threading.Event | None = None,
+    packets: str = "gyro_accel",
 ) -> int:
     """Open the two ptys, announce them, and play the drive from ``start_s`` for ``duration_s`` (default: to the
     end) at ``speed`` x real time. Stops cleanly on SIGINT/SIGTERM (main thread) or when ``stop_event`` is set.
-    Returns 0."""
+    ``packets``: "gyro_accel" (the firmware's default: the accelerometer in the stream) or "gyro". Returns 0."""
+    packet_plan = serial_packets(drive, packets)
     wheels = PtyPort("wheels")
     gps = PtyPort("gps")
     ports: dict[str, Any] = {
@@ -405,6 +464,7 @@ def play_drive(
         "gps_format": gps_format,
         "scenario": drive.scenario,
         "seed": drive.seed,
+        "packets": packets,
         "pid": os.getpid(),
     }
     stop = {"now": False}
@@ -428,8 +488,8 @@ def play_drive(
             if wheels.reader_present() and gps.reader_present():
                 break
             time.sleep(0.02)
-        sched = wheel_schedule(drive)
-        enc = WheelEncoder(drive)
+        sched = wheel_schedule(drive, packet_plan)
+        enc = WheelEncoder(drive, packet_plan)
         gps_events = list(gps_schedule(drive, gps_format))
         gps_t = np.array([t for t, _ in gps_events])
         end_s = drive.duration_s if duration_s is None else min(drive.duration_s, start_s + duration_s)
