@@ -18,6 +18,11 @@ Update times are the median and 99th percentile over the fixes just before each 
 least 100). Memory is the growth of the process RSS since the first fix (the drive itself is generated before).
 Plain iSAM2 is capped at 20,000 fixes by default (it grows: 50,000 fixes take about 12 minutes here). Timings are
 wall-clock on this (shared) machine.
+
+Target (issue 12 item 9): the online update's p99 under 2 ms on a long drive. The last lines give ours against it
+at each size up to the longest (50,000 fixes: 2.8 hours at 5 Hz), for the benchmarked profile and for the
+long-drive profile that the acceptance drives of tests/python/test_fusion.py use (one more fixed-lag run when it
+is not the one benchmarked).
 """
 
 from __future__ import annotations
@@ -42,13 +47,15 @@ sys.path.insert(0, str(ROOT / "python"))
 CHECKPOINTS = (100, 1_000, 10_000, 20_000, 50_000)
 TRACK_M = 1.45
 # --profile: the FusionConfig overrides benchmarked. "long-drive" is the profile for a calibrated vehicle on long
-# drives (config/gateway.example.toml, tests/python/test_fusion.py LONG_DRIVE): tight odometry noise and the GPS
-# wander state (both profiles have one Vector8 state per fix: pose, GPS wander, yaw drifts, compass offset).
+# drives (tests/python/test_fusion.py LONG_DRIVE, docs/fusion.md): tight odometry noise, the in-plane heading's
+# yaw random walk and the GPS wander state (both profiles have one Vector8 state per fix: pose, GPS wander, yaw
+# drifts, compass offset).
 PROFILES: dict[str, dict[str, Any]] = {
     "default": {},
-    "long-drive": {"odom_noise_frac": 0.02, "online_odom_noise_frac": 0.02, "odom_noise_yaw_rad_rtm": 0.001,
-                   "gps_wander_state": True},
+    "long-drive": {"odom_noise_frac": 0.02, "online_odom_noise_frac": 0.02, "odom_noise_yaw_rad_rtm": 0.0003,
+                   "odom_noise_floor_rad": 0.0005, "gps_wander_state": True},
 }
+P99_TARGET_MS = 2.0  # issue 12 item 9: online update p99
 
 
 def make_drive(n_fixes: int, seed: int = 1) -> dict[str, Any]:
@@ -195,16 +202,10 @@ def main() -> int:
         n = min(args.max_fixes, args.isam2_max) if kind == "isam2" else args.max_fixes
         if kind == "batch":
             n = min(n, args.batch_max)
-        t0 = time.perf_counter()
-        env = dict(os.environ, PYTHONPATH=str(ROOT / "python"))
-        res = subprocess.run([sys.executable, __file__, "--worker", kind, "--max-fixes", str(n),
-                              "--batch-max", str(args.batch_max), "--profile", args.profile], capture_output=True, text=True, env=env,
-                             check=False)
-        if res.returncode != 0:
-            print(res.stdout, res.stderr)
+        got = _run_worker(kind, n, args.batch_max, args.profile)
+        if got is None:
             return 1
-        rows[kind] = {r["fixes"]: r for r in map(json.loads, res.stdout.split("\n")[:-1])}
-        print(f"({kind}: {n} fixes in {time.perf_counter() - t0:.0f} s)", flush=True)
+        rows[kind] = got
     print(f"\nProfile: {args.profile} {PROFILES[args.profile]}")
     print("\nTime per online update (add_gps: pre-integration, gating, smoother update, estimate and covariance of the "
           "new state), ms,\nover the last 10 % of fixes before each size; RSS growth of the process since the first "
@@ -231,9 +232,35 @@ def main() -> int:
     last = rows["fixed_lag"][max(rows["fixed_lag"])]
     print(f"\nours: {last['window_values']} variables in the smoother at {last['fixes']} fixes (bounded by the lag); "
           "plain iSAM2 and the batch graph keep every factor.")
-    print(f"Target for ours: flat, p99 under 2 ms. Plain iSAM2 is run to {args.isam2_max} fixes and batch re-solves "
-          f"to {args.batch_max} (--isam2-max, --batch-max); larger sizes show (capped).")
+    print(f"Plain iSAM2 is run to {args.isam2_max} fixes and batch re-solves to {args.batch_max} (--isam2-max, "
+          "--batch-max); larger sizes show (capped).")
+    ours = {args.profile: rows["fixed_lag"]}
+    if args.profile != "long-drive":
+        got = _run_worker("fixed_lag", args.max_fixes, args.batch_max, "long-drive")
+        if got is None:
+            return 1
+        ours["long-drive"] = got
+    print(f"\nTarget (issue 12 item 9): online update p99 < {P99_TARGET_MS:g} ms on a long drive (ours, fixed-lag "
+          "smoother, 30 s lag; 5 fixes per second of driving)")
+    for profile, by_size in ours.items():
+        cells = ", ".join(f"{n} fixes {r['p99_ms']:.2f} ms" for n, r in sorted(by_size.items()))
+        worst = max(r["p99_ms"] for r in by_size.values())
+        verdict = "met" if worst < P99_TARGET_MS else "MISSED"
+        print(f"  {profile:>10}: p99 {cells}: {verdict} (worst {worst:.2f} ms)")
     return 0
+
+
+def _run_worker(kind: str, n: int, batch_max: int, profile: str) -> dict[int, dict[str, Any]] | None:
+    """One worker in a fresh process: its JSON rows by size (None, after printing its output, if it failed)."""
+    t0 = time.perf_counter()
+    env = dict(os.environ, PYTHONPATH=str(ROOT / "python"))
+    res = subprocess.run([sys.executable, __file__, "--worker", kind, "--max-fixes", str(n), "--batch-max",
+                          str(batch_max), "--profile", profile], capture_output=True, text=True, env=env, check=False)
+    if res.returncode != 0:
+        print(res.stdout, res.stderr)
+        return None
+    print(f"({kind}, {profile}: {n} fixes in {time.perf_counter() - t0:.0f} s)", flush=True)
+    return {r["fixes"]: r for r in map(json.loads, res.stdout.split("\n")[:-1])}
 
 
 if __name__ == "__main__":

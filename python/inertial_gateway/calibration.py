@@ -419,15 +419,24 @@ def track_and_relative_scale(t: F64, v_left: F64, v_right: F64, yaw_rate_rad_s: 
     return track, rel
 
 
-def course_from_positions(t: F64, east: F64, north: F64, min_step_m: float = COURSE_STEP_M) -> tuple[F64, F64]:
-    """Course over ground (rad, ENU) from successive fixes at least ``min_step_m`` apart, at their mid times."""
+def course_from_positions(t: F64, east: F64, north: F64, min_step_m: float = COURSE_STEP_M,
+                          yaw_t: F64 | None = None, yaw: F64 | None = None,
+                          max_turn_rad: float = math.radians(3.0)) -> tuple[F64, F64]:
+    """Course over ground (rad, ENU) from successive fixes at least ``min_step_m`` apart, at their mid times; given
+    a heading track (``yaw_t``, ``yaw``: dead reckoning), only over steps where it turned less than ``max_turn_rad``
+    (the chord of a turn lags the heading by half the turn: a loop turning one way biased the compass offset by
+    3 deg)."""
+    yaw_u = None if yaw is None else np.unwrap(yaw)
     out_t, out_c = [], []
     i = 0
     for j in range(1, t.size):
         d = math.hypot(east[j] - east[i], north[j] - north[i])
         if d >= min_step_m:
-            out_t.append(0.5 * (t[i] + t[j]))
-            out_c.append(math.atan2(north[j] - north[i], east[j] - east[i]))
+            straight = yaw_t is None or yaw_u is None or abs(
+                float(np.interp(t[j], yaw_t, yaw_u) - np.interp(t[i], yaw_t, yaw_u))) < max_turn_rad
+            if straight:
+                out_t.append(0.5 * (t[i] + t[j]))
+                out_c.append(math.atan2(north[j] - north[i], east[j] - east[i]))
             i = j
     return np.asarray(out_t), np.asarray(out_c)
 

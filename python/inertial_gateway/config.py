@@ -245,7 +245,7 @@ class CalibrationConfig:
     save_period_s: float = 60.0  # the daemon saves this often (and at shutdown)
     # each estimate is applied once its 1-sigma is below its threshold
     radius_sigma_max: float = 0.002  # relative, per wheel (0.2 %)
-    track_sigma_max_m: float = 0.02
+    track_sigma_max_m: float = 0.005  # the vehicle.toml track is usually right to 1 %: tyre load shift biases C3
     compass_sigma_max_deg: float = 2.0
 
 

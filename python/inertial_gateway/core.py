@@ -72,7 +72,8 @@ class GatewayCore:
         self.compass_offset_rad = calib.compass_offset_applied(self.calibration_prior, cfg.calibration)
         self.speed_scale = calib.SpeedScale()  # eq. C1 over this run, relative to the radii in use
         self.compass_cal = calib.CompassOffset()  # eq. C4 over this run
-        self._course_from: tuple[float, float] | None = None  # the fix the next course is measured from
+        self._course_from: tuple[float, float, float | None] | None = None  # the fix (and DR yaw) of the next course
+        self._dr_yaw: float | None = None  # the latest odometry yaw, unwrapped
         self._distance_m = 0.0  # driven this run (the odometry's wheel distances)
         self._recent_speeds: deque[tuple[float, float | None, float | None]] = deque(maxlen=400)  # t, v_l, v_r
         self._speed_fixes: deque[tuple[float, float]] = deque(maxlen=50)  # Doppler speeds waiting for the wheels
@@ -306,6 +307,9 @@ class GatewayCore:
         last = rows[-1]
         if last[6] is not None and last[7] is not None:
             self._distance_m = 0.5 * (abs(last[6]) + abs(last[7]))
+        if last[3] is not None:
+            prev = self._dr_yaw
+            self._dr_yaw = last[3] if prev is None else prev + float(self._gnss.wrap_angle(last[3] - prev))
         return out
 
     def _pose_output(self, t_host: float, pose: Any, source: str) -> Output:
@@ -411,14 +415,16 @@ class GatewayCore:
         if speed_m_s is not None:  # the wheels' speed at t usually completes a few ms later
             self._speed_fixes.append((t, float(speed_m_s)))
             self._drain_speed_fixes()
+        yaw_dr = self._dr_yaw  # the latest dead-reckoning yaw (unwrapped): the chord of a turn lags the heading
         if self._course_from is None:
-            self._course_from = (east, north)
+            self._course_from = (east, north, yaw_dr)
             return
-        e0, n0 = self._course_from
+        e0, n0, yaw0 = self._course_from
         if math.hypot(east - e0, north - n0) >= calib.COURSE_STEP_M:
-            if self.last_heading is not None:
+            straight = yaw_dr is None or yaw0 is None or abs(yaw_dr - yaw0) < math.radians(3.0)
+            if self.last_heading is not None and straight:
                 self.compass_cal.add(t, self.last_heading[1], math.atan2(north - n0, east - e0))
-            self._course_from = (east, north)
+            self._course_from = (east, north, yaw_dr)
 
     def _drain_speed_fixes(self) -> None:
         """Eq. C1 for each waiting Doppler speed that the wheels' published speeds now cover (older ones than

@@ -23,6 +23,7 @@ import math
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -331,7 +332,9 @@ def drive_calibration(drive: Drive, result: OdometryOutput, vehicle: VehicleConf
     # eq. C4: compass offset against the course over ground
     h = drive.heading
     if h is not None and len(h):
-        ct, cc = calib.course_from_positions(gps.t, gps.east_m, gps.north_m)
+        odo = result.odom
+        ct, cc = calib.course_from_positions(gps.t, gps.east_m, gps.north_m, yaw_t=odo.t if len(odo) else None,
+                                             yaw=odo.yaw_enu if len(odo) else None)
         c = calib.compass_offset(h.t, h.yaw_enu, ct, cc)
         if c is not None:
             out["compass_offset_deg"] = c
@@ -401,6 +404,65 @@ def run_pipeline(
         keep.append(pipe)
     out = pipe.run(drive.imu.t, drive.imu.wheel, drive.imu.gyro_rad_s, drive.imu.accel_m_s2, progress=progress)
     return out, pipe.diagnostics(), rates
+
+
+@dataclass
+class CalibratedRun:
+    """What `calibrated_run` did: the final pass's outputs, diagnostics and sample rates, the vehicle and origin it
+    used, and the calibration (what the file gave, what this drive found, the merged, which were applied)."""
+
+    result: OdometryOutput
+    diag: dict[str, Any]
+    rates: dict[str, float]
+    vehicle: VehicleConfig
+    origin: tuple[float, float, float]
+    first: OdometryEstimator
+    inplane_offset_rad_s: float = 0.0
+    yaw_source: str | None = None  # how the initial heading was found (None: the caller's)
+    posterior: calib.Calibration | None = None
+    found: dict[str, calib.Estimate] = field(default_factory=dict)
+    applied_prior: list[str] = field(default_factory=list)
+    applied: list[str] = field(default_factory=list)
+    convergence: list[list[float]] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def calibrated_run(drive: Drive, filt: FilterConfig, odometry: OdometryConfig, cal_cfg: CalibrationConfig,
+                   prior: calib.Calibration, gps: GpsData, origin: tuple[float, float, float], show: bool = False,
+                   self_calibrate: bool = True) -> CalibratedRun:
+    """The estimation passes of offline processing (docs/calibration.md, "Offline"): pass 1 with ``prior``'s
+    applied estimates, this drive's own calibration (`drive_calibration`) merged into ``prior``, the best initial
+    heading, pass 2 with the merged estimates applied and the in-plane estimators started from pass 1's. Without
+    ``self_calibrate``: pass 1 alone, with the configured vehicle. ``gps`` carries the fixes in UTM metres."""
+    timings: dict[str, float] = {}
+    vehicle, applied_prior = calib.apply(drive.vehicle, prior, cal_cfg) if self_calibrate else (drive.vehicle, [])
+    offset = calib.yaw_rate_offset_applied(prior) if self_calibrate else 0.0
+    t0 = time.perf_counter()
+    keep: list[OdometryEstimator] = []
+    result, diag, rates = run_pipeline(drive, vehicle, filt, origin, Progress("pipeline", enabled=show),
+                                       yaw_source=odometry.yaw_source, keep=keep, inplane_offset_rad_s=offset)
+    timings["pipeline_s"] = time.perf_counter() - t0
+    run = CalibratedRun(result, diag, rates, vehicle, origin, keep[0], offset, applied_prior=applied_prior,
+                        timings=timings)
+    if not self_calibrate:
+        return run
+    t0 = time.perf_counter()
+    found = drive_calibration(drive, result, vehicle, gps, prior, cal_cfg, run.convergence)
+    dist = float(np.hypot(np.diff(result.odom.x_m), np.diff(result.odom.y_m)).sum()) if len(result.odom) else 0.0
+    posterior = calib.merged(prior, found, dist)
+    vehicle, applied = calib.apply(drive.vehicle, posterior, cal_cfg)
+    yaw0, how = best_initial_yaw(result.odom, gps, drive.heading, calib.compass_offset_applied(posterior, cal_cfg))
+    origin = (origin[0], origin[1], yaw0)
+    offset = calib.yaw_rate_offset_applied(posterior)
+    timings["self_calibration_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    # the second pass starts the in-plane estimators from the first's (offline looks ahead)
+    result, diag, rates = run_pipeline(drive, vehicle, filt, origin, Progress("pipeline (calibrated)", enabled=show),
+                                       yaw_source=odometry.yaw_source, seed_from=run.first, inplane_offset_rad_s=offset)
+    timings["pipeline_calibrated_s"] = time.perf_counter() - t0
+    return dataclasses.replace(run, result=result, diag=diag, rates=rates, vehicle=vehicle, origin=origin,
+                               inplane_offset_rad_s=offset, yaw_source=how, posterior=posterior, found=found,
+                               applied=applied)
 
 
 def run_fusion(
@@ -564,31 +626,14 @@ def process_loaded(
         if warning:
             notes.append(warning + " (started from the configured values; the file is left as it is)")
             file_usable = False
-    vehicle, applied_prior = calib.apply(drive.vehicle, prior, cal_cfg) if self_calibrate else (drive.vehicle, [])
-    t0 = time.perf_counter()
-    first: list[OdometryEstimator] = []
-    result, diag, rates = run_pipeline(drive, vehicle, filt, origin, Progress("pipeline", enabled=show),
-                                       yaw_source=odometry.yaw_source, keep=first,
-                                       inplane_offset_rad_s=calib.yaw_rate_offset_applied(prior) if self_calibrate else 0.0)
-    timings["pipeline_s"] = time.perf_counter() - t0
+    run = calibrated_run(drive, filt, odometry, cal_cfg, prior, gps_utm, origin, show, self_calibrate)
+    timings.update(run.timings)
+    result, diag, rates, vehicle, origin = run.result, run.diag, run.rates, run.vehicle, run.origin
+    if run.yaw_source is not None:
+        yaw_source = run.yaw_source
     self_cal: dict[str, Any] | None = None
-    if self_calibrate:
-        t0 = time.perf_counter()
-        convergence: list[list[float]] = []
-        found = drive_calibration(drive, result, vehicle, gps_utm, prior, cal_cfg, convergence)
-        dist = float(np.hypot(np.diff(result.odom.x_m), np.diff(result.odom.y_m)).sum()) if len(result.odom) else 0.0
-        posterior = calib.merged(prior, found, dist)
-        vehicle, applied = calib.apply(drive.vehicle, posterior, cal_cfg)
-        yaw0, yaw_source = best_initial_yaw(result.odom, gps_utm, drive.heading,
-                                            calib.compass_offset_applied(posterior, cal_cfg))
-        origin = (origin[0], origin[1], yaw0)
-        timings["self_calibration_s"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        # the second pass starts the in-plane estimators from the first's (offline looks ahead)
-        result, diag, rates = run_pipeline(drive, vehicle, filt, origin, Progress("pipeline (calibrated)",
-                                           enabled=show), yaw_source=odometry.yaw_source, seed_from=first[0],
-                                           inplane_offset_rad_s=calib.yaw_rate_offset_applied(posterior))
-        timings["pipeline_calibrated_s"] = time.perf_counter() - t0
+    if run.posterior is not None:
+        posterior = run.posterior
         saved = False
         if calibration_file is not None and file_usable:
             try:
@@ -600,12 +645,12 @@ def process_loaded(
             "file": None if calibration_file is None else str(calibration_file),
             "saved": saved,
             "from_file": {k: e.to_json() for k, e in prior.estimates.items()},
-            "applied_from_file": applied_prior,
-            "this_drive": {k: e.to_json() for k, e in found.items()},
+            "applied_from_file": run.applied_prior,
+            "this_drive": {k: e.to_json() for k, e in run.found.items()},
             "merged": posterior.to_json(),
-            "applied": applied,
+            "applied": run.applied,
             "thresholds": dataclasses.asdict(cal_cfg),
-            "radius_scale_convergence": convergence,
+            "radius_scale_convergence": run.convergence,
             "vehicle": {"radius_scale_left": vehicle.left.radius_scale, "radius_scale_right": vehicle.right.radius_scale,
                         "track_width_m": vehicle.track_width_m,
                         "inplane_yaw_rate_offset_rad_s": calib.yaw_rate_offset_applied(posterior)},
@@ -628,7 +673,8 @@ def process_loaded(
             vehicle = _calibrated_vehicle(vehicle, calibration)
             t0 = time.perf_counter()
             result, diag, rates = run_pipeline(
-                drive, vehicle, filt, origin, Progress("pipeline (calibrated)", enabled=show)
+                drive, vehicle, filt, origin, Progress("pipeline (calibrated)", enabled=show),
+                yaw_source=odometry.yaw_source, seed_from=run.first, inplane_offset_rad_s=run.inplane_offset_rad_s,
             )
             timings["pipeline_calibrated_s"] = time.perf_counter() - t0
 

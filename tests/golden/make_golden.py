@@ -1,7 +1,9 @@
-"""Writes the outputs of `process` that tests/python/test_golden.py compares against, bit for bit.
+"""Writes the outputs of `process` and the recording that tests/python/test_golden.py compares against, bit for bit.
 
-They were written by the code before the package was laid out in layers (issue 13), so the test shows that the move
-changed no output. Run it again only when an output is meant to change, and say so in the commit:
+First written by the code before the package was laid out in layers (issue 13), to show that the move changed no
+output; written again when issue 12 changed the outputs on purpose (in-plane heading, self-calibration, the
+harder simulator, the calibration key). Run it again only when an output is meant to change, and say so in the
+commit:
 
     .venv/bin/python tests/golden/make_golden.py
 
@@ -71,7 +73,23 @@ def process(drive: Path, out: Path) -> None:
     cli("process", str(drive), "--out", str(out), "--no-plots", "--progress", "off")
 
 
+RECORDING = HERE / "recording.mcap"
+
+
+def write_recording(path: Path) -> int:
+    """3 s of synthetic wheel frames and NMEA through the daemon's core, recorded like the daemon (inputs and
+    outputs: tests/python/test_recording.py's helpers); returns the number of outputs."""
+    sys.path.insert(0, str(HERE.parent / "python"))
+    import test_recording
+
+    from inertial_gateway.config import GatewayConfig
+
+    reads, _ = test_recording._synthetic_streams(3.0)
+    return test_recording._record_like_the_daemon(path, reads, GatewayConfig())
+
+
 def main() -> int:
+    print(f"wrote {RECORDING}: {write_recording(RECORDING)} outputs")
     for name, sim_args in CASES.items():
         with tempfile.TemporaryDirectory() as tmp:
             work = Path(tmp)

@@ -1,11 +1,15 @@
 """Fusion (paper section IV): acceptance on seeded drives from the product simulator, plus unit-level tests.
 
-Acceptance (issue #4): long drives from `inertial_gateway.sim` (car x5 and the Husky loop x8, 22-23 min, seeds
-1-2; long against the GPS wander's 60 s correlation time, see `SIM_SCENARIOS`), gyro samples through the real
-`pipeline.OdometryEstimator`, fused online (fixed-lag smoother) and in paper mode (batch graph), scored against the
-simulator's truth; calibration on the car drive x8 with a 1 % wrong left radius. These use the fusion profile
-for a calibrated vehicle on long drives (`LONG_DRIVE`); the defaults (paper noise, white GPS) are checked for the
-batch/online agreement on one of them and on the real drive. Slow (about 3 minutes).
+Acceptance (issue 12 item 9, which restates issue #4's): long drives from `inertial_gateway.sim` with real sensors'
+errors (car x5 and the Husky loop x8, 22-23 min, seeds 1-2, 15-50 m multipath outliers; long against the GPS
+wander's 60 s correlation time, see `SIM_SCENARIOS`), through the product's own offline steps (`product_odometry`:
+in-plane heading with the accelerometer, the drive's self-calibration applied, the best initial heading), fused
+online (fixed-lag smoother) and in paper mode (batch graph) with the fusion profile for a calibrated vehicle on
+long drives (`LONG_DRIVE`), each mode scored against the simulator's truth: paper <= 0.45 x raw GPS RMSE, online
+smoothed <= 0.5 x, online real time <= 0.6 x, no error above 8 m; the targets these drives miss are strict xfails
+with the measured numbers (`KNOWN_MISSES`). The batch-online difference is reported, not asserted; the update
+time's p99 is bench/bench_fusion.py's. Calibration on the car drive x8 with a 1 % wrong left radius. Slow (about
+3 minutes).
 
 The other tests use a self-contained hand-made drive (`make_drive`): unicycle truth at 100 Hz, wheel distances
 with noise and a configurable radius error, dead reckoning by eq. 16 (truth generation only; the fusion uses the DR
@@ -26,7 +30,17 @@ import gtsam
 import numpy as np
 import pytest
 
-from inertial_gateway.config import ConfigError, FilterConfig, FusionConfig, parse_gateway
+from inertial_gateway import calibration as calib
+from inertial_gateway import interchange, processing
+from inertial_gateway.config import (
+    CalibrationConfig,
+    ConfigError,
+    FilterConfig,
+    FusionConfig,
+    OdometryConfig,
+    VehicleConfig,
+    parse_gateway,
+)
 from inertial_gateway.fusion import OnlineFusion, calibrate, factors, fuse_batch, fuse_online, reintegrate
 from inertial_gateway.fusion.track import align_2d
 from inertial_gateway.gnss import UtmProjector
@@ -174,23 +188,54 @@ def online(drive: Drive):
 
 # ================================================================================ acceptance on simulator drives
 #
-# Issue #4: seeded drives from the product simulator (inertial_gateway.sim), processed by the real pipeline
-# (pipeline.OdometryEstimator, anchored like processing.py: first fix, first compass heading), fused in both modes,
-# scored against the simulator's truth.
+# Issue 12 item 9: seeded drives from the product simulator (inertial_gateway.sim, with real sensors' errors: gyro
+# scale errors, axle tilt, an off-centre rim mount, tyres 2.7 % below the nominal radius, a -43 deg compass on the
+# car) processed by the product's own offline steps (`product_odometry`: in-plane heading with the accelerometer,
+# the drive's self-calibration applied, the best initial heading), fused in both modes, scored against the
+# simulator's truth.
 
 # Drives long compared with the GPS wander's correlation time (60 s): the targets are properties of such drives
 # (the mean of the wander over the drive stays in every fix; the oracle below measures it). The car scenario with
-# straights and stands x5 (7.6 km, 22 min) and the Husky loop driven 8 times (2 km, 23 min); the oracle is then at
-# 0.10-0.25 x raw on seeds 1-6 (on the original 4-min drives 0.30-0.61).
+# straights and stands x5 (7.8 km, 22 min) and the Husky loop driven 8 times (2.1 km, 23 min); the oracle is then
+# at 0.10-0.25 x raw on seeds 1-2.
 # name: (base, scale, loops); "car-long" (x8: 12 km, 35 min) for the calibration
 SIM_SCENARIOS = {"car": ("car", 5.0, 1), "husky-loop": ("husky-loop", 1.0, 8), "car-long": ("car", 8.0, 1)}
 SIM_DRIVES = tuple((name, seed) for name in ("car", "husky-loop") for seed in (1, 2))
 CALIB_DRIVES = tuple(("car-long", seed) for seed in (1, 2))
-# The fusion profile for a calibrated vehicle on long drives (config/gateway.example.toml): tight odometry and the
-# GPS wander state; the defaults (paper: 10 %, white GPS) are for any vehicle and short drives
-LONG_DRIVE = {"odom_noise_frac": 0.02, "online_odom_noise_frac": 0.02, "odom_noise_yaw_rad_rtm": 0.001,
-              "gps_wander_state": True}
+# The fusion profile for a calibrated vehicle on long drives (config/gateway.example.toml): tight odometry, the GPS
+# wander state, and the yaw random walk of the product's in-plane heading as measured on these drives (the DR yaw
+# error against truth grows as 6-8e-4 rad/sqrt(s) at 2-8 m/s, 0.3 deg per minute: floor 5e-4 rad/sqrt(s) plus
+# 3e-4 rad/sqrt(m) gives 6.6e-4 at 2 m/s and 9.9e-4 at 8 m/s). The defaults (paper: 10 %, white GPS, 2e-3
+# rad/sqrt(s) and 1e-2 rad/sqrt(m)) are for any vehicle and short drives.
+LONG_DRIVE = {"odom_noise_frac": 0.02, "online_odom_noise_frac": 0.02, "odom_noise_yaw_rad_rtm": 0.0003,
+              "odom_noise_floor_rad": 0.0005, "gps_wander_state": True}
 SIM_RATE_HZ = 208.0  # gyro ODR: fast to simulate; the pipeline's odometry is the same as at 1660 Hz to ~1 %
+# issue 12 item 9, each mode against truth: RMSE over raw GPS RMSE, and the largest error
+TARGET_PAPER, TARGET_SMOOTHED, TARGET_REAL_TIME, TARGET_MAX_M = 0.45, 0.5, 0.6, 8.0
+# Targets these drives miss, measured (strict: a case that starts meeting its target fails until its entry goes).
+# What the fused track follows there is the GPS wander, not the odometry: fed the simulator's perfect odometry
+# instead of the product's, the fusion gives the same numbers to 0.01 x raw and 0.1 m (car-2: smoothed 0.536, real
+# time 0.586, max 8.0 / 9.1 m). The compass, the radius and the heading are not the cause (each replaced by truth
+# in turn: within 0.01 x raw); the online model is: the same graph with the whole drive in its window gives 0.51
+# on car-2 where the batch gives 0.40 (not the 30 s lag, the relinearisation, the compass or the drift states:
+# each measured). See docs/fusion.md, Measured.
+KNOWN_MISSES = {
+    ("car", 2, "smoothed_rmse"): "0.531 x raw: the GPS wander's 6-7 m episode from 840 to 1080 s (30 s mean of the "
+                                 "fix error) is followed, 5-6 m off there; the batch gives 0.40",
+    ("car", 2, "smoothed_max"): "8.1 m at 907 s, in the same wander episode (batch: 4.2 m)",
+    ("car", 1, "real_time_max"): "10.9 m at 145 s, 70 s into the first straight: causal, the first minute's 4 m "
+                                 "wander is all it has",
+    ("car", 2, "real_time_max"): "9.0 m at 890 s, in the wander episode",
+    ("husky-loop", 2, "real_time_max"): "8.6 m at 16 s, before the smoother starts (the provisional position-only "
+                                        "filter, sigma_yaw = pi); 5.7 m after",
+}
+
+
+def _known_miss(request: pytest.FixtureRequest, case: SimCase, what: str) -> None:
+    reason = KNOWN_MISSES.get((case.name, case.seed, what))
+    if reason is not None:
+        request.applymarker(pytest.mark.xfail(strict=True, reason=f"issue 12 item 9 not met on {case.name}-"
+                                                                  f"{case.seed}: {reason}"))
 
 
 def sim_scenario(name: str) -> sim.Scenario:
@@ -203,20 +248,41 @@ def sim_scenario(name: str) -> sim.Scenario:
 
 
 @dataclass
-class SimCase:
-    drive: sim.SimulatedDrive
+class ProductOdometry:
+    """What the product's offline steps make of a drive before the fusion (`product_odometry`)."""
+
     odom: OdometryBatch
+    vehicle: VehicleConfig  # the configured vehicle with the drive's self-calibration applied
+    found: dict[str, calib.Estimate]  # the drive's own estimates (pass 1)
+    applied: list[str]  # those applied (sigma below the thresholds)
+    yaw_source: str  # how the initial heading was found
+
+
+@dataclass
+class SimCase:
+    name: str
+    seed: int
+    drive: sim.SimulatedDrive
+    product: ProductOdometry
     gps_t: np.ndarray
     gps_e: np.ndarray  # UTM, NaN without a fix
     gps_n: np.ndarray
     raw_rmse: float  # raw GPS fixes (with fix) against truth
     oracle_rmse: float  # the truth's shape rigidly fitted to the fixes: what perfect odometry would give
-    online: dict
-    paper: dict
+    online: dict = dataclasses.field(default_factory=dict)
+    paper: dict = dataclasses.field(default_factory=dict)
+    errors: dict = dataclasses.field(default_factory=dict)  # mode -> (t, error m) against truth
+
+    @property
+    def odom(self) -> OdometryBatch:
+        return self.product.odom
 
     def err(self, t: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         tr = self.drive.truth_at(t)
         return np.hypot(x - tr["x"], y - tr["y"])
+
+    def ratio(self, mode: str) -> float:
+        return _rms(self.errors[mode][1]) / self.raw_rmse
 
     def args(self) -> tuple[OdometryBatch, GpsData, HeadingData]:
         return sim_args(self.drive, self.odom, self.gps_e, self.gps_n)
@@ -233,22 +299,53 @@ def sim_args(d: sim.SimulatedDrive, odom: OdometryBatch, e: np.ndarray,
     return odom, gps, HeadingData(d.heading_t, d.heading_yaw_enu)
 
 
-def sim_inputs(name: str, seed: int, radius_err_left: float = 0.0):
-    """Simulate, project the fixes to UTM (gnss.UtmProjector) and run the pipeline; the vehicle config may carry
-    a wrong left radius (the simulator's wheel is the true one)."""
+@functools.cache
+def simulated(name: str, seed: int) -> tuple[sim.SimulatedDrive, np.ndarray, np.ndarray]:
+    """The simulated drive and its fixes projected to UTM (gnss.UtmProjector; NaN without a fix), once per
+    session."""
     d = sim.simulate(sim_scenario(name), seed=seed, rate_hz=SIM_RATE_HZ, keep_components=False)
     ok = d.gps_fix != 0
     e, n = np.full(len(d.gps_t), np.nan), np.full(len(d.gps_t), np.nan)
     e[ok], n[ok] = UtmProjector().to_utm(d.gps_lat[ok], d.gps_lon[ok])
+    return d, e, n
+
+
+def product_odometry(d: sim.SimulatedDrive, e: np.ndarray, n: np.ndarray,
+                     radius_err_left: float = 0.0) -> ProductOdometry:
+    """The drive through the product's offline steps before the fusion, as `processing.process_loaded` takes them
+    (no calibration file): the drive as the reader gives it (accelerometer, fixes only, the receiver's Doppler
+    speed), pass 1 with the configured vehicle (in-plane heading, ``yaw_source="auto"``), the drive's own
+    calibration merged and applied, the best initial heading, pass 2. The configured vehicle may carry a wrong left
+    radius (the simulator's wheel is the true one)."""
     veh = d.vehicle
     if radius_err_left:
         veh = dataclasses.replace(veh, left=dataclasses.replace(veh.left, radius_m=veh.left.radius_m
                                                                  * (1 + radius_err_left)))
-    pipe = OdometryEstimator(veh, FilterConfig(), SIM_RATE_HZ)
-    first = int(np.flatnonzero(ok)[0])
-    pipe.set_origin(float(e[first]), float(n[first]), float(d.heading_yaw_enu[0]))
-    odom = pipe.run(d.imu.t, d.imu.wheel, d.imu.gyro_rad_s).odom
-    return d, odom, e, n
+    ok = np.isfinite(e)
+    gps = GpsData(d.gps_t[ok], d.gps_lat[ok], d.gps_lon[ok], d.gps_alt[ok], d.gps_fix[ok], d.gps_hdop[ok],
+                  source="sim", rows_no_fix=int((~ok).sum()), east_m=e[ok], north_m=n[ok],
+                  speed_m_s=d.gps_speed_m_s[ok])
+    heading = HeadingData(d.heading_t, d.heading_yaw_enu, source="sim")
+    drive = interchange.Drive(Path(f"sim-{d.scenario}-{d.seed}"), veh,
+                              interchange.ImuData(d.imu.t, d.imu.wheel, d.imu.gyro_rad_s, d.imu.accel_m_s2),
+                              gps, heading)
+    yaw0, _ = processing.initial_yaw(heading, gps.t, e[ok], n[ok])
+    origin = (float(e[ok][0]), float(n[ok][0]), yaw0)
+    run = processing.calibrated_run(drive, FilterConfig(), OdometryConfig(yaw_source="auto"), CalibrationConfig(),
+                                    calib.Calibration.for_vehicle(veh), gps, origin)
+    out, vehicle, found, applied, how = run.result, run.vehicle, run.found, run.applied, run.yaw_source
+    return ProductOdometry(out.odom, vehicle, found, applied, how or "")
+
+
+def wheel_scale_errors(d: sim.SimulatedDrive, odom: OdometryBatch) -> tuple[float, float]:
+    """Each wheel's distance over the drive against the truth (the ground distance of the wheel centre), minus
+    one: what a radius calibration should bring to zero."""
+    out = []
+    for v, s in ((d.truth_v_left, odom.s_left_m), (d.truth_v_right, odom.s_right_m)):
+        true = np.concatenate(([0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * np.diff(d.truth_t))))
+        span = np.interp(odom.t[-1], d.truth_t, true) - np.interp(odom.t[0], d.truth_t, true)
+        out.append(float((s[-1] - s[0]) / span - 1.0))
+    return out[0], out[1]
 
 
 def _oracle_rmse(d: sim.SimulatedDrive, e: np.ndarray, n: np.ndarray) -> float:
@@ -272,24 +369,44 @@ def sim_case(request: pytest.FixtureRequest) -> SimCase:
 
 @functools.cache
 def _sim_case(name: str, seed: int) -> SimCase:
-    """A long drive simulated, run through the pipeline and fused in both modes with the long-drive profile
-    (once per test session)."""
-    d, odom, e, n = sim_inputs(name, seed)
+    """A long drive simulated, through the product's offline steps, fused in both modes with the long-drive
+    profile (once per test session). Scored as the product outputs them: paper and online smoothed as
+    trajectory.csv holds them (`processing.densify_trajectory`: the fused states and 10 Hz between them), real time
+    as the daemon publishes (a pose at each fix)."""
+    d, e, n = simulated(name, seed)
     ok = np.isfinite(e)
     tr = d.truth_at(d.gps_t[ok])
     raw = _rms(np.hypot(e[ok] - tr["x"], n[ok] - tr["y"]))
-    case = SimCase(d, odom, d.gps_t, e, n, raw, _oracle_rmse(d, e, n), {}, {})
-    tw = d.vehicle.track_width_m
+    case = SimCase(name, seed, d, product_odometry(d, e, n), d.gps_t, e, n, raw, _oracle_rmse(d, e, n))
+    tw = case.product.vehicle.track_width_m
     case.online = fuse_online(*case.args(), FusionConfig(**LONG_DRIVE), tw)
     case.paper = fuse_batch(*case.args(), FusionConfig(mode="paper", **LONG_DRIVE), tw)
     on = case.online
-    ratios = {k: _rms(case.err(*v)) / raw for k, v in {
-        "online": (on["t"], on["x_m"], on["y_m"]),
-        "realtime": (on["published_t"], on["published_x_m"], on["published_y_m"]),
-        "paper": (case.paper["t"], case.paper["x_m"], case.paper["y_m"])}.items()}
-    print(f"\n{name}-{seed}: raw {raw:.2f} m, oracle {case.oracle_rmse / raw:.3f}, "
-          + ", ".join(f"{k} {v:.3f}" for k, v in ratios.items()))
+    for mode, res in (("paper", case.paper), ("smoothed", on)):
+        traj = processing.densify_trajectory({k: res[k] for k in ("t", "x_m", "y_m", "yaw_enu")}, case.odom)
+        case.errors[mode] = (traj["t"], case.err(traj["t"], traj["x_m"], traj["y_m"]))
+    case.errors["real_time"] = (on["published_t"], case.err(on["published_t"], on["published_x_m"],
+                                                            on["published_y_m"]))
+    d_bo = _batch_online_diff(case)
+    init_t = on["diagnostics"]["init_t"]
+    rt_t, rt_e = case.errors["real_time"]
+    print(f"\n{name}-{seed}: raw {raw:.2f} m, oracle {case.oracle_rmse / raw:.3f}; x raw / max m: "
+          + ", ".join(f"{m} {case.ratio(m):.3f} / {case.errors[m][1].max():.2f}" for m in case.errors)
+          + f" ({rt_e[rt_t > init_t].max():.2f} after the smoother starts at {init_t - rt_t[0]:.0f} s); "
+          f"batch-online {_rms(d_bo):.2f} m RMS, {d_bo.max():.2f} max; self-calibration {case.product.applied}, "
+          f"initial heading from {case.product.yaw_source}")
     return case
+
+
+def _batch_online_diff(c: SimCase) -> np.ndarray:
+    """Distances between the batch and the online smoothed positions at the fix states."""
+    pa, on = c.paper, c.online
+    fix_t = pa["t"][pa["is_fix"]]
+    bx, by = pa["x_m"][pa["is_fix"]], pa["y_m"][pa["is_fix"]]
+    idx = np.minimum(np.searchsorted(fix_t, on["t"]), len(fix_t) - 1)
+    ok = np.abs(fix_t[idx] - on["t"]) < 1e-6
+    assert ok.sum() > 0.95 * len(fix_t)
+    return np.hypot(bx[idx[ok]] - on["x_m"][ok], by[idx[ok]] - on["y_m"][ok])
 
 
 def test_sim_drive_holds_40_m_multipath_outliers(sim_case: SimCase) -> None:
@@ -308,29 +425,69 @@ def test_sim_drive_holds_40_m_multipath_outliers(sim_case: SimCase) -> None:
     assert sim_case.oracle_rmse <= 0.35 * sim_case.raw_rmse, (sim_case.oracle_rmse, sim_case.raw_rmse)
 
 
-def test_sim_paper_rmse_half_of_raw_gps_and_within_8_m(sim_case: SimCase) -> None:
-    """Issue #4 on the paper (batch) graph: RMSE <= 0.5 x raw GPS RMSE and no fused position > 8 m from truth,
-    with the 15-50 m multipath outliers in the input (the GPS wander state carries the slow GPS error)."""
+def test_sim_fusion_gets_the_products_calibrated_in_plane_odometry(sim_case: SimCase) -> None:
+    """What the fusion is fed is what `process` feeds it: the radius scale and the wheels' relative scale from the
+    drive's own GPS (Doppler speed) applied, each wheel's distance over the drive within 0.2 % of truth (measured
+    0.00-0.03 %; the vehicle.toml radius is 2.7 % long), the heading from the in-plane gyro axes (the DR yaw
+    error grows by about 0.3 deg per minute, not by the degrees per minute a 0.3 % wheel mismatch gives eq. 16)."""
+    p = sim_case.product
+    assert {"radius_scale", "relative_scale"} <= set(p.applied), p.applied
+    el, er = wheel_scale_errors(sim_case.drive, p.odom)
+    assert abs(el) < 0.002 and abs(er) < 0.002, (el, er)
+    assert p.yaw_source.startswith("dead reckoning fitted"), p.yaw_source
+    od = p.odom
+    yaw_err = np.unwrap(od.yaw_enu) - np.unwrap(sim_case.drive.truth_at(od.t)["yaw"])
+    k = round(60.0 * (len(od.t) - 1) / (od.t[-1] - od.t[0]))  # one minute of samples
+    per_minute = float(np.degrees(np.std(yaw_err[k:] - yaw_err[:-k])))
+    assert per_minute < 0.6, per_minute  # measured 0.24-0.37 deg
+
+
+def test_sim_paper_rmse(sim_case: SimCase) -> None:
+    """Issue 12 item 9, paper (batch) graph: RMSE <= 0.45 x raw GPS, with the 15-50 m multipath outliers in the
+    input (measured 0.17-0.40 on seeds 1-2)."""
     c = sim_case
+    assert c.ratio("paper") <= TARGET_PAPER, (c.ratio("paper"), c.oracle_rmse / c.raw_rmse)
     pa = c.paper
-    e = c.err(pa["t"], pa["x_m"], pa["y_m"])
-    assert _rms(e) <= 0.5 * c.raw_rmse, (_rms(e) / c.raw_rmse, c.oracle_rmse / c.raw_rmse)
-    assert e.max() <= 8.0, e.max()
     assert np.all(np.diff(pa["t"]) >= 0) and len(pa["t"]) >= len(c.odom.t)  # 100 Hz states + fix states
 
 
-def test_sim_online_rmse(sim_case: SimCase) -> None:
-    """The online fixed-lag smoother (30 s lag) on the same drives. Issue #4's 0.5 x raw is met on 7 of the 8
-    drives of seeds 1-4 (0.28-0.46), NOT on car-2 (0.536): there even the online graph smoothed over the whole
-    drive (no lag) gives 0.50-0.51 and the batch 0.48; the slow GPS wander (3 m, 60 s) of that drive's last
-    eight minutes stays in every estimate. Asserted: the measured level with margin (smoothed <= 0.56, real time,
-    what the daemon publishes, <= 0.62 x raw; measured 0.31-0.54 and 0.31-0.59 on seeds 1-4)."""
+def test_sim_paper_max_error(sim_case: SimCase) -> None:
+    """Issue 12 item 9: no paper position more than 8 m from truth (measured 3.0-4.2 m)."""
+    assert sim_case.errors["paper"][1].max() <= TARGET_MAX_M
+
+
+def test_sim_online_smoothed_rmse(request: pytest.FixtureRequest, sim_case: SimCase) -> None:
+    """Issue 12 item 9, the online fixed-lag smoother (30 s lag), each state's estimate when it left the window:
+    RMSE <= 0.5 x raw (measured 0.31-0.47; car-2 misses, `KNOWN_MISSES`)."""
+    _known_miss(request, sim_case, "smoothed_rmse")
+    assert sim_case.ratio("smoothed") <= TARGET_SMOOTHED, sim_case.ratio("smoothed")
+
+
+def test_sim_online_smoothed_max_error(request: pytest.FixtureRequest, sim_case: SimCase) -> None:
+    """Issue 12 item 9: no smoothed position more than 8 m from truth (measured 4.8-7.2 m; car-2 misses)."""
+    _known_miss(request, sim_case, "smoothed_max")
+    assert sim_case.errors["smoothed"][1].max() <= TARGET_MAX_M
+
+
+def test_sim_online_real_time_rmse(request: pytest.FixtureRequest, sim_case: SimCase) -> None:
+    """Issue 12 item 9, online in real time (what the daemon publishes at each fix, data up to the fix only):
+    RMSE <= 0.6 x raw (measured 0.35-0.58)."""
+    _known_miss(request, sim_case, "real_time_rmse")
+    assert sim_case.ratio("real_time") <= TARGET_REAL_TIME, sim_case.ratio("real_time")
+
+
+def test_sim_online_real_time_max_error(request: pytest.FixtureRequest, sim_case: SimCase) -> None:
+    """Issue 12 item 9: no published position more than 8 m from truth (measured 7.3 m on husky-1; 8.6-10.9 m on
+    the others, `KNOWN_MISSES`: a causal estimate cannot tell the GPS wander from the track)."""
+    _known_miss(request, sim_case, "real_time_max")
+    assert sim_case.errors["real_time"][1].max() <= TARGET_MAX_M
+
+
+def test_sim_online_gates_outliers_and_finds_the_compass_offset(sim_case: SimCase) -> None:
+    """The online pass on the same drives: the large outliers gated, every epoch accounted for, no
+    re-initialisation, a pose published at each fix, the compass offset found."""
     c = sim_case
     on = c.online
-    smoothed = _rms(c.err(on["t"], on["x_m"], on["y_m"])) / c.raw_rmse
-    realtime = _rms(c.err(on["published_t"], on["published_x_m"], on["published_y_m"])) / c.raw_rmse
-    assert smoothed <= 0.56, (smoothed, realtime)
-    assert realtime <= 0.62, (smoothed, realtime)
     d = on["diagnostics"]
     # the large outliers (>= 30 m; the 15-30 m ones may pass the 5-sigma gate and are down-weighted by Huber)
     big = c.drive.gps_outlier & (c.drive.gps_fix != 0) & (np.hypot(c.drive.gps_err_east_m,
@@ -342,76 +499,51 @@ def test_sim_online_rmse(sim_case: SimCase) -> None:
     assert len(on["published_t"]) == len(c.gps_t)  # a pose at every fix
     assert on["smoothed"].mean() > 0.95
     # the compass offset (a component of each online state) is found: the simulated compasses are off by
-    # -12 deg (car, with 5 deg of slow wander) and 1.5 deg (Husky)
-    truth_offset = -12.0 if c.drive.scenario.startswith("car") else 1.5
+    # -43 deg (car, with 5 deg of slow wander) and 1.5 deg (Husky, 1 deg of wander)
+    truth_offset = -43.0 if c.drive.scenario.startswith("car") else 1.5
     assert abs(d["compass_offset_deg"] - truth_offset) < 8.0, d["compass_offset_deg"]
-    # online p99 (the bench measures it cleanly; here the machine is shared): bounded
+    # online update time (the bench measures p99 against its 2 ms target; here the machine is shared): bounded
     assert d["update_ms"]["p50_ms"] < 5.0
 
 
-def test_sim_online_max_error(sim_case: SimCase) -> None:
-    """No online position > 8 m from truth (issue #4): the smoothed track is within 6.5 m on 7 of the 8 drives
-    of seeds 1-4, car-2 reaches 8.00 m (in its wander episode, where the batch reaches 7.0 m); real time
-    reaches 11 m at the start of car-1 (yaw from the first fixes). Asserted: the measured bound with margin,
-    8.5 m smoothed and 12 m real time, NOT the issue's 8 m."""
-    c = sim_case
-    on = c.online
-    assert c.err(on["t"], on["x_m"], on["y_m"]).max() <= 8.5
-    assert c.err(on["published_t"], on["published_x_m"], on["published_y_m"]).max() <= 12.0
+def test_sim_batch_online_difference_is_reported(record_property, sim_case: SimCase) -> None:
+    """Issue 12 item 9: the difference of batch and online (smoothed, at the fix states) is reported, not asserted
+    (measured 1.7-2.5 m RMS with the wander state: the batch averages the GPS wander over the whole drive, the
+    online graph cannot, even with the whole drive in its window; docs/fusion.md)."""
+    diff = _batch_online_diff(sim_case)
+    record_property("batch_online_rms_m", round(_rms(diff), 3))
+    record_property("batch_online_max_m", round(float(diff.max()), 3))
+    print(f"\n{sim_case.name}-{sim_case.seed}: batch - online {_rms(diff):.2f} m RMS, {diff.max():.2f} m max")
+    assert np.isfinite(diff).all()
 
 
-def test_sim_batch_and_online_agree(sim_case: SimCase) -> None:
-    """Batch (paper) vs online on the fix states. Issue #4 asks 0.5 m RMSE: NOT met with the GPS wander state
-    (measured 1.0-1.7 m on seeds 1-4). The batch averages the wander over the whole drive; the 30 s-lag smoother
-    cannot, and a longer lag buys little for its cost (README's lag sweep: 60 s 1.0-1.5 m at p99 1.2 ms, 120 s
-    0.8-1.3 m at p99 2.3-4.5 ms, the whole drive in the smoother 0.4-0.7 m, the rest being the online model's
-    yaw-drift states and causal gating; `test_sim_batch_online_difference_is_the_smoothers_horizon`). With a
-    white-GPS model both follow the wander and agree within 0.5 m (see
-    `test_sim_batch_and_online_agree_with_the_default_noise`). Asserted: the measured level with margin and that
-    the difference is the online's excess error (the batch is the better)."""
-    c = sim_case
-    d, e_on, e_pa = _batch_online_diff(c, c.paper, c.online)
-    assert _rms(d) <= 2.0, _rms(d)
-    assert e_pa < e_on and _rms(d) <= 1.2 * math.sqrt(max(e_on**2 - e_pa**2, 0.0)) + 0.5, (_rms(d), e_on, e_pa)
-
-
-def test_sim_batch_online_difference_is_the_smoothers_horizon() -> None:
-    """What separates batch and online with the GPS wander state is the online smoother's horizon: on the same
-    drive a 120 s lag brings the online closer to the batch and to the truth (car-1: 1.69 -> 1.18 m from the
-    batch, 0.46 -> 0.42 x raw; the sweep 30 / 60 / 120 / 300 s / whole drive on four drives is in the README,
-    with the update time it costs)."""
-    c = _sim_case("car", 1)
-    on120 = fuse_online(*c.args(), FusionConfig(**LONG_DRIVE, lag_s=120.0), c.drive.vehicle.track_width_m)
-    d30, e30, _ = _batch_online_diff(c, c.paper, c.online)
-    d120, e120, _ = _batch_online_diff(c, c.paper, on120)
-    assert _rms(d120) <= 0.8 * _rms(d30), (_rms(d120), _rms(d30))
-    assert e120 < e30, (e120, e30)
-
-
-def _batch_online_diff(c: SimCase, pa: dict, on: dict) -> tuple[np.ndarray, float, float]:
-    """Distances between the batch and the online smoothed positions at the fix states; both RMSEs there."""
-    fix_t = pa["t"][pa["is_fix"]]
-    bx, by = pa["x_m"][pa["is_fix"]], pa["y_m"][pa["is_fix"]]
-    idx = np.minimum(np.searchsorted(fix_t, on["t"]), len(fix_t) - 1)
-    ok = np.abs(fix_t[idx] - on["t"]) < 1e-6
-    assert ok.sum() > 0.95 * len(fix_t)
-    d = np.hypot(bx[idx[ok]] - on["x_m"][ok], by[idx[ok]] - on["y_m"][ok])
-    e_on = _rms(c.err(on["t"][ok], on["x_m"][ok], on["y_m"][ok]))
-    e_pa = _rms(c.err(fix_t[idx[ok]], bx[idx[ok]], by[idx[ok]]))
-    return d, e_on, e_pa
-
-
-def test_sim_batch_and_online_agree_with_the_default_noise() -> None:
-    """Issue #4's 0.5 m agreement of batch and online, met with the default (paper, white-GPS) noise on the car
-    drive: both then follow the GPS wander alike (and miss 0.5 x raw: 0.54-0.62 measured on these drives). One
-    drive: each batch solve of a 22-min drive costs ~20 s."""
-    c = _sim_case("car", 1)
-    tw = c.drive.vehicle.track_width_m
-    on = fuse_online(*c.args(), FusionConfig(), tw)
-    pa = fuse_batch(*c.args(), FusionConfig(mode="paper"), tw)
-    d, e_on, e_pa = _batch_online_diff(c, pa, on)
-    assert _rms(d) <= 0.5, (_rms(d), e_on, e_pa)
-    assert e_on < c.raw_rmse and e_pa < c.raw_rmse
+@pytest.mark.parametrize("drive", CALIB_DRIVES, ids=[f"{n}-{s}" for n, s in CALIB_DRIVES])
+def test_sim_calibration_with_a_one_percent_wrong_radius(drive: tuple[str, int]) -> None:
+    """The car drive x8 (12 km) with the left radius configured 1 % too large (on top of the tyres rolling 2.7 %
+    below the nominal radius). The product's radius calibration is the self-calibration (`calibration`, applied
+    by `product_odometry`): it takes the error out of both wheels, each wheel's distance within 0.2 % of truth
+    (issue 12; measured 0.02 %). `fusion.calibrate` (the GTSAM graph of ``process --calibrate``) on that
+    odometry then finds the common radius scale left to within 0.2 % of truth with a sigma that says so
+    (measured -0.08 %, sigma 0.07 %). Not asserted any more: its per-wheel split and track width. The in-plane
+    heading does not depend on the wheel difference or the track, so its graph cannot see them (it returns the
+    same scale for both wheels and a track from nothing: 1.48 m for 1.45); on gyro-only (differential) odometry of
+    this simulator it fails outright (car-long-1: +9.4 % / +6.8 % and a track of 3.2 m, reported unreliable:
+    the wheels differ by 1.5 %, DR turns 5 deg/s at 8 m/s)."""
+    name, seed = drive
+    d, e, n = simulated(name, seed)
+    p = product_odometry(d, e, n, radius_err_left=0.01)
+    assert {"radius_scale", "relative_scale"} <= set(p.applied), p.applied
+    el, er = wheel_scale_errors(d, p.odom)
+    assert abs(el) < 0.002 and abs(er) < 0.002, (el, er)
+    cal = calibrate(*sim_args(d, p.odom, e, n), p.vehicle.track_width_m, FusionConfig(calibrate=True, **LONG_DRIVE))
+    # the graph's scale k multiplies the distances: the right one is 1 / (1 + error)
+    kl, kr = cal["radius_scale_left"] * (1 + el), cal["radius_scale_right"] * (1 + er)  # 1.0 = truth
+    print(f"\n{name}-{seed}: self-calibrated wheels {100 * el:+.3f} / {100 * er:+.3f} % of truth; fusion.calibrate "
+          f"{100 * (kl - 1):+.3f} / {100 * (kr - 1):+.3f} %, sigma {100 * cal['sigma_radius_scale_left']:.3f} %, "
+          f"track {cal['track_width_m']:.3f} m (the simulator's {d.vehicle.track_width_m} m)")
+    assert abs(kl - 1.0) < 0.002 and abs(kr - 1.0) < 0.002, cal
+    assert cal["sigma_radius_scale_left"] < 0.001 and cal["sigma_radius_scale_right"] < 0.001, cal
+    assert cal["reliable"] and cal["applied"], cal
 
 
 def test_simulated_drive_has_what_the_tests_need(drive: Drive) -> None:
@@ -440,27 +572,6 @@ def test_yaw_through_the_wrap_and_compass_offset(drive: Drive, online) -> None:
     assert abs(d["compass_offset_deg"] - math.degrees(drive.compass_offset_rad)) < 6.0
     for yaw in (online["yaw_enu"], online["published_yaw_enu"]):
         assert np.all(yaw >= -np.pi) and np.all(yaw < np.pi)
-
-
-@pytest.mark.parametrize("drive", CALIB_DRIVES, ids=[f"{n}-{s}" for n, s in CALIB_DRIVES])
-def test_sim_calibration_with_a_one_percent_wrong_radius(drive: tuple[str, int]) -> None:
-    """The car drive x8 (12 km) with the left radius configured 1 % too large (the true scale is 1/1.01): both
-    wheels' radius scales within 0.2 % (issue #4), the track width within 3 %, reported reliable with sigmas
-    (GPS wander included) that say so. The common scale comes from GPS displacement over long baselines with
-    3 m of wander: on the x5 drive (7.6 km) sigma is 0.12 % and seed 3 is off by 0.22 %; on the Husky loop
-    (249 m laps, 40 m straights) sigma is 0.9 % however many laps (measured 0.3-1.0 %): not a calibration
-    drive."""
-    name, seed = drive
-    d, odom, e, n = sim_inputs(name, seed, radius_err_left=0.01)
-    tw = d.vehicle.track_width_m
-    cal = calibrate(*sim_args(d, odom, e, n), tw, FusionConfig(calibrate=True, **LONG_DRIVE))
-    kl, kr = cal["radius_scale_left"] * 1.01, cal["radius_scale_right"]  # 1.0 = the true radius
-    print(f"\n{name}-{seed}: left {100 * (kl - 1):+.3f} %, right {100 * (kr - 1):+.3f} %, track "
-          f"{cal['track_width_m'] - tw:+.4f} m, sigma {100 * cal['sigma_radius_scale_left']:.3f} %")
-    assert abs(kl - 1.0) < 0.002 and abs(kr - 1.0) < 0.002, cal
-    assert abs(cal["track_width_m"] - tw) < 0.03 * tw, cal
-    assert cal["sigma_radius_scale_left"] < 0.001 and cal["sigma_radius_scale_right"] < 0.001, cal
-    assert cal["reliable"] and cal["applied"], cal
 
 
 def test_fusion_config_keys_are_checked(tmp_path: Path) -> None:

@@ -38,9 +38,9 @@ def test_process_outputs_identical_to_golden(name: str, tmp_path: Path) -> None:
     assert make_golden.stable_report(out / "report.json", drive) == json.loads((want / "report.json").read_text())
 
 
-def test_replay_check_of_a_recording_made_before_the_move() -> None:
-    """tests/golden/recording-pre-layout.mcap: 3 s of synthetic wheel frames and NMEA through the daemon's core,
-    recorded (inputs and outputs) by the code before the layout change; replaying it must reproduce every output."""
+def test_replay_check_of_a_recording_made_by_earlier_code() -> None:
+    """tests/golden/recording.mcap: 3 s of synthetic wheel frames and NMEA through the daemon's core, recorded
+    (inputs and outputs) by earlier code (make_golden.py); replaying it must reproduce every output."""
     from inertial_gateway.cli import main
 
-    assert main(["replay", str(GOLDEN / "recording-pre-layout.mcap"), "--check"]) == 0
+    assert main(["replay", str(make_golden.RECORDING), "--check"]) == 0

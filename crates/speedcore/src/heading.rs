@@ -273,7 +273,8 @@ impl HeadingFilter {
                 && y.variance_rad2_s2.is_finite()
             {
                 w_sum += 1.0 / y.variance_rad2_s2;
-                wr_sum += (y.rate_rad_s - self.s.inplane_offset_rad_s) / y.variance_rad2_s2; // eq. I23
+                // eq. I23: the in-plane rates less their calibrated offset
+                wr_sum += (y.rate_rad_s - self.s.inplane_offset_rad_s) / y.variance_rad2_s2;
             }
         }
         let ip = (w_sum > 0.0).then(|| YawRate {
