@@ -28,6 +28,19 @@ accelerometer at 553 Hz per wheel: gravity turning in the wheel plane at the gyr
 runs the in-plane yaw estimator ([odometry] yaw_source = "auto"). Its CPU beside the gyro-only daemon's, round by
 round, is the issue's "+1 point of a core at most".
 
+"daemon, mTLS" (issue 14) is the daemon as docs/security.md deploys it: listening on ``tls/127.0.0.1:PORT`` with
+``[zenoh.tls]`` certificates made by ``inertial-gateway certs init DIR --vehicle car --client bench`` (once per
+run, in a temporary folder) and ``[zenoh.access] readers = ["bench"]`` (access control on); the latency subscriber
+is the same feeder subscriber with the ``bench`` client certificate (`client.make_zenoh_config` with `TlsFiles`,
+as `GatewayClient` builds it). Its latency and CPU are reported beside the plain-TCP daemon's, round by round.
+
+"daemon, ROS 2 + Foxglove" (issue 15): ``[ros2] enabled = true`` and ``[foxglove] listen = "127.0.0.1:PORT"``
+(docs/ros2.md), with a viewer process attached as they would be used: a Zenoh client subscribed to every ROS 2
+key (``<domain>/**``, so the CDR samples really leave the daemon) and a Foxglove WebSocket client
+(ws-protocol) subscribed to every channel the server advertises (without a subscriber the Foxglove server only
+pays a ``has_sinks()`` check). Its CPU beside the plain daemon's, round by round, is the issue's "+2 points of a
+core at most"; the viewer's message rates show that the outputs flowed.
+
 CPU: user + system time of the daemon process (all its threads) over the measurement window, in percent of one
 core, and by thread (named at the OS level). The machine's speed drifts by tens of percent over minutes (a shared
 VM), so the set-ups take turns in rounds and the median per set-up is reported, with the ratio of the daemon to
@@ -109,6 +122,97 @@ while True:
 """
 
 
+# issue 15's consumer: a Zenoh client subscribed to every ROS 2 key of the daemon (argv[1]: its endpoint; CDR samples
+# counted by topic) and a Foxglove WebSocket client (argv[2]: ws://...) subscribed to every advertised channel
+# (MessageData counted by topic). Each line on stdin prints the counts so far (JSON); "stop" or EOF ends it.
+VIEWER = r"""
+import asyncio, json, os, struct, sys, threading, time
+import zenoh
+from websockets.asyncio.client import connect
+
+counts = {}
+lock = threading.Lock()
+def bump(k):
+    with lock:
+        counts[k] = counts.get(k, 0) + 1
+
+conf = zenoh.Config()
+conf.insert_json5("mode", '"client"')
+conf.insert_json5("connect/endpoints", json.dumps([sys.argv[1]]))
+conf.insert_json5("scouting/multicast/enabled", "false")
+session = zenoh.open(conf)
+def on_ros(s):
+    parts = str(s.key_expr).split("/")  # <domain>/<topic...>/<pkg>::msg::dds_::<Type>_/RIHS01_<hash>
+    bump("ros2 /" + "/".join(parts[1:-2]))
+ros_sub = session.declare_subscriber("0/**", on_ros)
+ready = threading.Event()
+
+async def fox():
+    async with connect(sys.argv[2], subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"],
+                       max_size=None) as ws:
+        topics, next_id = {}, 1
+        while True:
+            m = await ws.recv()
+            if isinstance(m, str):
+                j = json.loads(m)
+                if j.get("op") == "advertise" and j["channels"]:
+                    subs = []
+                    for c in j["channels"]:
+                        topics[next_id] = c["topic"]
+                        subs.append({"id": next_id, "channelId": c["id"]})
+                        next_id += 1
+                    await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                    ready.set()
+            elif m and m[0] == 0x01:  # MessageData: op, subscription id, log time, payload
+                bump("foxglove " + topics.get(struct.unpack_from("<I", m, 1)[0], "?"))
+
+def fox_thread():
+    try:
+        asyncio.run(fox())
+    except Exception as exc:
+        print(json.dumps({"error": repr(exc)}), flush=True)
+        os._exit(1)
+
+threading.Thread(target=fox_thread, daemon=True).start()
+if not ready.wait(20):
+    print(json.dumps({"error": "no Foxglove channels advertised in 20 s"}), flush=True)
+    os._exit(1)
+print(json.dumps({"ready": True}), flush=True)
+while True:
+    cmd = sys.stdin.readline()
+    with lock:
+        snap = dict(counts)
+    print(json.dumps({"t": time.monotonic(), "counts": snap}), flush=True)
+    if not cmd or cmd.strip() == "stop":
+        break
+os._exit(0)
+"""
+
+
+def make_pki(base: Path) -> Path:
+    """``inertial-gateway certs init`` of the bench's parties: the vehicle ``car`` (the daemon's listening and
+    connecting certificate; 127.0.0.1 is among its names) and the client ``bench`` (the latency subscriber)."""
+    pki = base / "pki"
+    subprocess.run([sys.executable, "-m", "inertial_gateway", "certs", "init", str(pki), "--vehicle", "car",
+                    "--client", "bench"], check=True, stdout=subprocess.DEVNULL)
+    return pki
+
+
+def tls_subscriber_main(pki: str, argv: list[str]) -> int:
+    """The feeder's subscriber over mTLS: its `zenoh.Config()` is the client configuration `GatewayClient` builds
+    with the ``bench`` certificate (`client.make_zenoh_config`, `TlsFiles`); the subscriber is otherwise unchanged
+    (its own inserts of mode, endpoint and scouting go over it)."""
+    import test_daemon_feed as feed
+    import zenoh
+
+    from inertial_gateway.client import TlsFiles, make_zenoh_config
+
+    connect = argv[argv.index("--connect") + 1]
+    conf = make_zenoh_config(connect, mode="client", multicast_scouting=False, tls=TlsFiles.in_dir(pki, "bench"))
+    zenoh.Config = lambda: conf  # type: ignore[assignment,misc]  # the subscriber makes one
+    return feed.subscriber_main(argv)
+
+
 def accel_writer_main(argv: list[str]) -> int:
     """The feeder's writer with GYRO_ACCEL packets: 3 gyro samples a packet and, on the first, the accelerometer
     of a rim sensor whose wheel turns at the gyro's axle (z) rate (gravity turning in the x-y plane, 9.81 m/s^2,
@@ -143,7 +247,29 @@ def accel_writer_main(argv: list[str]) -> int:
     return feed.writer_main(argv)
 
 
-def _config(tmp: Path, port: int, wheels: Path, gps: Path, record: bool, express: bool, batch_s: float) -> Path:
+def _config(tmp: Path, port: int, wheels: Path, gps: Path, record: bool, express: bool, batch_s: float,
+            pki: Path | None = None, fox_port: int = 0) -> Path:
+    """The daemon's gateway.toml; ``pki``: over mTLS with access control (the ``bench`` client a reader);
+    ``fox_port``: with the ROS 2 output and the Foxglove server on that port."""
+    scheme = "tls" if pki is not None else "tcp"
+    extra = ""
+    if pki is not None:
+        extra += f"""
+[zenoh.tls]
+ca = "{pki / "ca.pem"}"
+cert = "{pki / "car.pem"}"
+key = "{pki / "car.key"}"
+client_auth = true
+[zenoh.access]
+readers = ["bench"]
+"""
+    if fox_port:
+        extra += f"""
+[ros2]
+enabled = true
+[foxglove]
+listen = "127.0.0.1:{fox_port}"
+"""
     cfg = tmp / "gateway.toml"
     cfg.write_text(
         f"""
@@ -155,10 +281,11 @@ port = "{wheels}"
 port = "{gps}"
 baud = 115200
 [zenoh]
-listen = ["tcp/127.0.0.1:{port}"]
+listen = ["{scheme}/127.0.0.1:{port}"]
 multicast_scouting = false
 express = {"true" if express else "false"}
 publish_batch_s = {batch_s}
+{extra}
 [record]
 enabled = {"true" if record else "false"}
 dir = "{tmp / "rec"}"
@@ -223,6 +350,8 @@ def run_once(
     node_phase: float = 0.0,
     read_only: bool = False,
     accel: bool = False,
+    tls: bool = False,
+    viewers: bool = False,
 ) -> dict[str, Any]:
     env = {**os.environ, "RUST_LOG": "error"}
     with tempfile.TemporaryDirectory(prefix="bench-daemon-") as tmp_s:
@@ -265,7 +394,9 @@ def run_once(
                 target = subprocess.Popen([sys.executable, "-c", RELAY, str(wheels), f"tcp/127.0.0.1:{port}"], env=env)
                 prefix, keys = "vehicle/bench", ("wheels/left/speed",)
             else:
-                cfg = _config(tmp, port, wheels, gps, args.record, args.express, batch_s)
+                fox_port = free_port() if viewers else 0
+                cfg = _config(tmp, port, wheels, gps, args.record, args.express, batch_s,
+                              pki=args.pki if tls else None, fox_port=fox_port)
                 target = subprocess.Popen(
                     [sys.executable, "-m", "inertial_gateway", "run", "--config", str(cfg)],
                     env=env,
@@ -282,15 +413,27 @@ def run_once(
                 cpu = 100.0 * ((c1.user + c1.system) - (c0.user + c0.system)) / (w1 - w0)
                 none = np.array([])
                 return {"lat": none, "age": none, "cpu": cpu, "rss_mb": ps.memory_info().rss / 1e6, "rate_left": 0.0,
-                        "threads": {}}
+                        "threads": {}, "viewer_hz": {}}
             wait_listening(port, target)
+            viewer = None
+            if viewers:
+                wait_listening(fox_port, target)
+                viewer = subprocess.Popen(
+                    [sys.executable, "-c", VIEWER, f"tcp/127.0.0.1:{port}", f"ws://127.0.0.1:{fox_port}"],
+                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
+                started.append(viewer)
+                assert viewer.stdout is not None
+                ready = json.loads(viewer.stdout.readline() or '{"error": "the viewer exited"}')
+                if "error" in ready:
+                    raise RuntimeError(f"ROS 2 + Foxglove viewer: {ready['error']}")
+            sub_prog = [str(Path(__file__).resolve()), "--tls-subscriber", str(args.pki)] if tls else [str(FEED)]
             sub = subprocess.Popen(
                 [
                     sys.executable,
-                    str(FEED),
+                    *sub_prog,
                     "subscriber",
                     "--connect",
-                    f"tcp/127.0.0.1:{port}",
+                    f"{'tls' if tls else 'tcp'}/127.0.0.1:{port}",
                     "--prefix",
                     prefix,
                     "--out",
@@ -307,11 +450,15 @@ def run_once(
             time.sleep(args.warmup)
             ps = psutil.Process(target.pid)
             th0 = _thread_cpu_s(target.pid)
+            v0 = _viewer_counts(viewer)
             c0, w0 = ps.cpu_times(), time.monotonic()
             t_window = time.time()
             time.sleep(args.duration)
             c1, w1 = ps.cpu_times(), time.monotonic()
             th1 = _thread_cpu_s(target.pid)
+            v1 = _viewer_counts(viewer)
+            viewer_hz = {k: (n - v0["counts"].get(k, 0)) / (v1["t"] - v0["t"]) for k, n in v1["counts"].items()} \
+                if viewer is not None else {}
             cpu = 100.0 * ((c1.user + c1.system) - (c0.user + c0.system)) / (w1 - w0)
             threads = {k: 100.0 * (v - th0.get(k, 0.0)) / (w1 - w0) for k, v in th1.items()}
             rss = ps.memory_info().rss / 1e6
@@ -333,12 +480,22 @@ def run_once(
                     except json.JSONDecodeError:
                         pass
             return {"lat": lat, "age": age, "cpu": cpu, "rss_mb": rss, "rate_left": n_window / args.duration,
-                    "threads": threads}
+                    "threads": threads, "viewer_hz": viewer_hz}
         finally:
             for p in reversed(started):
                 if p.poll() is None:
                     p.kill()
                 p.wait(timeout=10)
+
+
+def _viewer_counts(viewer: subprocess.Popen[Any] | None) -> dict[str, Any]:
+    """The viewer's message counts so far by topic (and its monotonic time); {} without a viewer."""
+    if viewer is None:
+        return {}
+    assert viewer.stdin is not None and viewer.stdout is not None
+    viewer.stdin.write("count\n")
+    viewer.stdin.flush()
+    return json.loads(viewer.stdout.readline())  # type: ignore[no-any-return]
 
 
 def _merge(runs: list[dict[str, Any]]) -> dict[str, Any]:
@@ -353,12 +510,16 @@ def _merge(runs: list[dict[str, Any]]) -> dict[str, Any]:
         "rss_mb": max(r["rss_mb"] for r in runs),
         "rate_left": float(np.median([r["rate_left"] for r in runs])),
         "threads": {k: float(np.median([r["threads"].get(k, 0.0) for r in runs])) for k in names},
+        "viewer_hz": {k: float(np.median([r["viewer_hz"].get(k, 0.0) for r in runs]))
+                      for k in {k for r in runs for k in r["viewer_hz"]}},
     }
 
 
 def main() -> int:
     if sys.argv[1:2] == ["--accel-writer"]:
         return accel_writer_main(sys.argv[3:])  # argv: --accel-writer writer ARGS...
+    if sys.argv[1:2] == ["--tls-subscriber"]:
+        return tls_subscriber_main(sys.argv[2], sys.argv[4:])  # argv: --tls-subscriber PKI subscriber ARGS...
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=12.0, help="measurement window per round, s")
     ap.add_argument("--rounds", type=int, default=3, help="rounds; each runs every set-up once, in turn")
@@ -369,7 +530,11 @@ def main() -> int:
     ap.add_argument("--skip-batch", action="store_true", help="do not measure [zenoh] publish_batch_s = 0.01")
     ap.add_argument("--skip-phase", action="store_true", help="do not measure the nodes out of step")
     ap.add_argument("--skip-accel", action="store_true", help="do not measure the accelerometer (GYRO_ACCEL) stream")
-    ap.add_argument("--only", default="", help="set-up names to run, separated by ';' (e.g. 'daemon;daemon, accelerometer')")
+    ap.add_argument("--skip-tls", action="store_true", help="do not measure the daemon over mTLS")
+    ap.add_argument("--skip-viewers", action="store_true", help="do not measure the daemon with ROS 2 + Foxglove on")
+    ap.add_argument("--only", default="", help="set-up names to run, separated by ';' (e.g. 'daemon;daemon, mTLS'); "
+                    "see --list")
+    ap.add_argument("--list", action="store_true", help="print the set-up names and exit")
     args, _ = ap.parse_known_args()
     setups: dict[str, dict[str, Any]] = {"daemon": {"relay": False}}
     if not args.skip_accel:
@@ -380,12 +545,38 @@ def main() -> int:
         setups["daemon, nodes out of step"] = {"relay": False, "node_phase": 0.43}
     if not args.skip_batch:
         setups["daemon, batch 10 ms"] = {"relay": False, "batch_s": 0.01}
+    if not args.skip_tls:
+        # issue 14: as docs/security.md deploys it (mTLS, access control), the subscriber a listed reader
+        setups["daemon, mTLS"] = {"relay": False, "tls": True}
+    if not args.skip_viewers:
+        # issue 15: [ros2] enabled and the live Foxglove server, each with a subscriber to everything
+        setups["daemon, ROS 2 + Foxglove"] = {"relay": False, "viewers": True}
     if not args.skip_relay:
         setups["bare relay (floor)"] = {"relay": True}
         setups["pty read only (floor)"] = {"relay": False, "read_only": True}
+    if args.list:
+        print("\n".join(setups))
+        return 0
     if args.only:
         wanted = {w.strip() for w in args.only.split(";") if w.strip()}
+        unknown = wanted - set(setups)
+        if unknown:
+            print(f"--only: unknown set-up(s) {sorted(unknown)}; the set-ups are: {'; '.join(setups)}",
+                  file=sys.stderr)
+            return 2
         setups = {name: kw for name, kw in setups.items() if name in wanted}
+    pki_dir = None
+    if any(kw.get("tls") for kw in setups.values()):
+        pki_dir = tempfile.TemporaryDirectory(prefix="bench-daemon-pki-")
+        args.pki = make_pki(Path(pki_dir.name))
+    try:
+        return _run_and_report(args, setups)
+    finally:
+        if pki_dir is not None:
+            pki_dir.cleanup()
+
+
+def _run_and_report(args: argparse.Namespace, setups: dict[str, dict[str, Any]]) -> int:
     # the machine's speed drifts by tens of % over minutes (a shared VM): the set-ups take turns, round by round,
     # and the CPU reported is the median over the rounds
     runs: dict[str, list[dict[str, Any]]] = {name: [] for name in setups}
@@ -422,9 +613,41 @@ def main() -> int:
         if r["threads"]:
             busy = sorted(((v, k) for k, v in r["threads"].items() if v >= 0.05), reverse=True)
             print(f"  {name}: CPU by thread, %: " + ", ".join(f"{k} {v:.1f}" for v, k in busy))
+    for name, r in results.items():
+        if r["viewer_hz"]:
+            hz = sorted(r["viewer_hz"].items())
+            print(f"  {name}: the viewer received, msgs/s: " + ", ".join(f"{k} {v:.1f}" for k, v in hz))
+    for name in ("daemon, mTLS", "daemon, ROS 2 + Foxglove"):
+        rx = results.get(name)
+        if rx is not None:  # the daemon's own targets, in this deployment
+            p99_x, cpu_x = pct(rx["lat"] * 1e3, 99), rx["cpu"]
+            print(
+                f"targets ({name}): p99 < 2 ms: {'met' if p99_x < 2.0 else 'NOT met'} ({p99_x:.3f} ms); "
+                f"CPU < 10 % of one core: {'met' if cpu_x < 10.0 else 'NOT met'} ({cpu_x:.1f} %)"
+            )
     if "daemon" not in results:
         return 0
     d = results["daemon"]
+    # paired by round (the same machine speed): each set-up's CPU minus the plain daemon's of the same round
+    tls_r = results.get("daemon, mTLS")
+    if tls_r is not None:
+        extra = [a - b for a, b in zip(tls_r["cpus"], d["cpus"], strict=True)]
+        dp50 = pct(tls_r["lat"] * 1e3, 50) - pct(d["lat"] * 1e3, 50)
+        dp99 = pct(tls_r["lat"] * 1e3, 99) - pct(d["lat"] * 1e3, 99)
+        print(
+            f"mTLS (tls/, access control) - plain TCP: CPU {float(np.median(extra)):+.2f} points of a core (per round: "
+            f"{', '.join(f'{x:+.2f}' for x in extra)}); latency p50 {dp50:+.3f} ms, p99 {dp99:+.3f} ms"
+        )
+    view = results.get("daemon, ROS 2 + Foxglove")
+    if view is not None:
+        extra = [a - b for a, b in zip(view["cpus"], d["cpus"], strict=True)]
+        med = float(np.median(extra))
+        dp99 = pct(view["lat"] * 1e3, 99) - pct(d["lat"] * 1e3, 99)
+        print(
+            f"ROS 2 + Foxglove on (each with a subscriber) - off: {med:+.2f} points of a core (per round: "
+            f"{', '.join(f'{x:+.2f}' for x in extra)}); target <= +2: {'met' if med <= 2.0 else 'NOT met'}; "
+            f"JSON speeds' latency p99 {dp99:+.3f} ms"
+        )
     acc = results.get("daemon, accelerometer")
     if acc is not None:
         # paired by round (the same machine speed): the issue's target is at most +1 point of a core

@@ -396,6 +396,13 @@ def test_export_ros2_bag_reads_back(recording: Path, core_outputs: Any, tmp_path
             s = mr.get_summary()
             assert s is not None and {sc.encoding for sc in s.schemas.values()} == {"ros2msg"}
             assert {c.message_encoding for c in s.channels.values()} == {"cdr"}
+        # and mcap-ros2-support (the MCAP project's own ROS 2 decoder) decodes every message from the file alone
+        from mcap_ros2.decoder import DecoderFactory
+
+        with open(out, "rb") as fh:
+            seen = sum(1 for _s, _c, _m, ros_msg in make_reader(fh, decoder_factories=[DecoderFactory()])
+                       .iter_decoded_messages() if ros_msg is not None)
+        assert seen == sum(summary["messages"].values())
 
 
 # ------------------------------------------------------------------------------------------- live Foxglove

@@ -525,10 +525,20 @@ def test_echo_over_mtls_and_its_bad_files(daemon: int, pki: dict[str, Path]) -> 
     assert res.returncode == 2 and "--key" in res.stderr and "does not match" in res.stderr
 
 
-def test_replay_publish_keeps_the_daemons_rules(pki: dict[str, Path]) -> None:
-    """The golden recording's config (made before issue 14) listens on tcp/0.0.0.0:7447: it still loads for
-    --check, but --publish refuses to open that listener; a loopback --listen is fine."""
-    rec = ROOT / "tests" / "golden" / "recording-pre-layout.mcap"
+def test_replay_publish_keeps_the_daemons_rules(pki: dict[str, Path], tmp_path: Path) -> None:
+    """A recording made before issue 14 has a config listening on tcp/0.0.0.0:7447 (the old default): it still loads
+    for --check, but --publish refuses to open that listener; a loopback --listen is fine."""
+    import dataclasses
+
+    from test_recording import _record_like_the_daemon, _synthetic_streams
+
+    from inertial_gateway.config import GatewayConfig
+
+    old = GatewayConfig()
+    old = dataclasses.replace(old, zenoh=dataclasses.replace(old.zenoh, listen=("tcp/0.0.0.0:7447",)))
+    rec = tmp_path / "old.mcap"
+    _record_like_the_daemon(rec, _synthetic_streams(2.0)[0], old)
+    assert cli("replay", str(rec), "--check").returncode == 0
     res = cli("replay", str(rec), "--publish")
     assert res.returncode == 2 and "allow_insecure" in res.stderr, res.stderr
     t = tls_of(pki, "car")
