@@ -122,9 +122,10 @@ while True:
 """
 
 
-# issue 15's consumer: a Zenoh client subscribed to every ROS 2 key of the daemon (argv[1]: its endpoint; CDR samples
-# counted by topic) and a Foxglove WebSocket client (argv[2]: ws://...) subscribed to every advertised channel
-# (MessageData counted by topic). Each line on stdin prints the counts so far (JSON); "stop" or EOF ends it.
+# issue 15's consumer: a Zenoh client subscribed to every ROS 2 key of the daemon (argv[1]: its endpoint, or "-";
+# CDR samples counted by topic) and a Foxglove WebSocket client (argv[2]: ws://..., or "-") subscribed to every
+# advertised channel (MessageData counted by topic). Each line on stdin prints the counts so far (JSON); "stop" or
+# EOF ends it.
 VIEWER = r"""
 import asyncio, json, os, struct, sys, threading, time
 import zenoh
@@ -136,15 +137,16 @@ def bump(k):
     with lock:
         counts[k] = counts.get(k, 0) + 1
 
-conf = zenoh.Config()
-conf.insert_json5("mode", '"client"')
-conf.insert_json5("connect/endpoints", json.dumps([sys.argv[1]]))
-conf.insert_json5("scouting/multicast/enabled", "false")
-session = zenoh.open(conf)
 def on_ros(s):
     parts = str(s.key_expr).split("/")  # <domain>/<topic...>/<pkg>::msg::dds_::<Type>_/RIHS01_<hash>
     bump("ros2 /" + "/".join(parts[1:-2]))
-ros_sub = session.declare_subscriber("0/**", on_ros)
+if sys.argv[1] != "-":
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([sys.argv[1]]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    session = zenoh.open(conf)
+    ros_sub = session.declare_subscriber("0/**", on_ros)
 ready = threading.Event()
 
 async def fox():
@@ -173,7 +175,10 @@ def fox_thread():
         print(json.dumps({"error": repr(exc)}), flush=True)
         os._exit(1)
 
-threading.Thread(target=fox_thread, daemon=True).start()
+if sys.argv[2] != "-":
+    threading.Thread(target=fox_thread, daemon=True).start()
+else:
+    ready.set()
 if not ready.wait(20):
     print(json.dumps({"error": "no Foxglove channels advertised in 20 s"}), flush=True)
     os._exit(1)
@@ -248,9 +253,9 @@ def accel_writer_main(argv: list[str]) -> int:
 
 
 def _config(tmp: Path, port: int, wheels: Path, gps: Path, record: bool, express: bool, batch_s: float,
-            pki: Path | None = None, fox_port: int = 0) -> Path:
+            pki: Path | None = None, ros2: bool = False, fox_port: int = 0) -> Path:
     """The daemon's gateway.toml; ``pki``: over mTLS with access control (the ``bench`` client a reader);
-    ``fox_port``: with the ROS 2 output and the Foxglove server on that port."""
+    ``ros2``: with the ROS 2 output; ``fox_port``: with the Foxglove server on that port."""
     scheme = "tls" if pki is not None else "tcp"
     extra = ""
     if pki is not None:
@@ -263,10 +268,13 @@ client_auth = true
 [zenoh.access]
 readers = ["bench"]
 """
-    if fox_port:
-        extra += f"""
+    if ros2:
+        extra += """
 [ros2]
 enabled = true
+"""
+    if fox_port:
+        extra += f"""
 [foxglove]
 listen = "127.0.0.1:{fox_port}"
 """
@@ -351,7 +359,7 @@ def run_once(
     read_only: bool = False,
     accel: bool = False,
     tls: bool = False,
-    viewers: bool = False,
+    viewers: str = "",
 ) -> dict[str, Any]:
     env = {**os.environ, "RUST_LOG": "error"}
     with tempfile.TemporaryDirectory(prefix="bench-daemon-") as tmp_s:
@@ -394,9 +402,9 @@ def run_once(
                 target = subprocess.Popen([sys.executable, "-c", RELAY, str(wheels), f"tcp/127.0.0.1:{port}"], env=env)
                 prefix, keys = "vehicle/bench", ("wheels/left/speed",)
             else:
-                fox_port = free_port() if viewers else 0
+                fox_port = free_port() if viewers in ("both", "foxglove") else 0
                 cfg = _config(tmp, port, wheels, gps, args.record, args.express, batch_s,
-                              pki=args.pki if tls else None, fox_port=fox_port)
+                              pki=args.pki if tls else None, ros2=viewers in ("both", "ros2"), fox_port=fox_port)
                 target = subprocess.Popen(
                     [sys.executable, "-m", "inertial_gateway", "run", "--config", str(cfg)],
                     env=env,
@@ -417,9 +425,11 @@ def run_once(
             wait_listening(port, target)
             viewer = None
             if viewers:
-                wait_listening(fox_port, target)
+                if fox_port:
+                    wait_listening(fox_port, target)
                 viewer = subprocess.Popen(
-                    [sys.executable, "-c", VIEWER, f"tcp/127.0.0.1:{port}", f"ws://127.0.0.1:{fox_port}"],
+                    [sys.executable, "-c", VIEWER, f"tcp/127.0.0.1:{port}" if viewers != "foxglove" else "-",
+                     f"ws://127.0.0.1:{fox_port}" if fox_port else "-"],
                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
                 started.append(viewer)
                 assert viewer.stdout is not None
@@ -550,15 +560,19 @@ def main() -> int:
         setups["daemon, mTLS"] = {"relay": False, "tls": True}
     if not args.skip_viewers:
         # issue 15: [ros2] enabled and the live Foxglove server, each with a subscriber to everything
-        setups["daemon, ROS 2 + Foxglove"] = {"relay": False, "viewers": True}
+        setups["daemon, ROS 2 + Foxglove"] = {"relay": False, "viewers": "both"}
     if not args.skip_relay:
         setups["bare relay (floor)"] = {"relay": True}
         setups["pty read only (floor)"] = {"relay": False, "read_only": True}
+    # only with --only (not in the default run): the two viewers of issue 15 one at a time, to split their cost
+    optional = {"daemon, ROS 2 only": {"relay": False, "viewers": "ros2"},
+                "daemon, Foxglove only": {"relay": False, "viewers": "foxglove"}}
     if args.list:
-        print("\n".join(setups))
+        print("\n".join([*setups, *(f"{name}   (only with --only)" for name in optional)]))
         return 0
     if args.only:
         wanted = {w.strip() for w in args.only.split(";") if w.strip()}
+        setups.update({name: kw for name, kw in optional.items() if name in wanted})
         unknown = wanted - set(setups)
         if unknown:
             print(f"--only: unknown set-up(s) {sorted(unknown)}; the set-ups are: {'; '.join(setups)}",
@@ -617,7 +631,7 @@ def _run_and_report(args: argparse.Namespace, setups: dict[str, dict[str, Any]])
         if r["viewer_hz"]:
             hz = sorted(r["viewer_hz"].items())
             print(f"  {name}: the viewer received, msgs/s: " + ", ".join(f"{k} {v:.1f}" for k, v in hz))
-    for name in ("daemon, mTLS", "daemon, ROS 2 + Foxglove"):
+    for name in ("daemon, mTLS", "daemon, ROS 2 + Foxglove", "daemon, ROS 2 only", "daemon, Foxglove only"):
         rx = results.get(name)
         if rx is not None:  # the daemon's own targets, in this deployment
             p99_x, cpu_x = pct(rx["lat"] * 1e3, 99), rx["cpu"]
@@ -638,15 +652,18 @@ def _run_and_report(args: argparse.Namespace, setups: dict[str, dict[str, Any]])
             f"mTLS (tls/, access control) - plain TCP: CPU {float(np.median(extra)):+.2f} points of a core (per round: "
             f"{', '.join(f'{x:+.2f}' for x in extra)}); latency p50 {dp50:+.3f} ms, p99 {dp99:+.3f} ms"
         )
-    view = results.get("daemon, ROS 2 + Foxglove")
-    if view is not None:
+    for name, what in (("daemon, ROS 2 + Foxglove", "ROS 2 + Foxglove"), ("daemon, ROS 2 only", "ROS 2 only"),
+                       ("daemon, Foxglove only", "Foxglove only")):
+        view = results.get(name)
+        if view is None:
+            continue
         extra = [a - b for a, b in zip(view["cpus"], d["cpus"], strict=True)]
         med = float(np.median(extra))
         dp99 = pct(view["lat"] * 1e3, 99) - pct(d["lat"] * 1e3, 99)
+        target = f"target <= +2: {'met' if med <= 2.0 else 'NOT met'}; " if what == "ROS 2 + Foxglove" else ""
         print(
-            f"ROS 2 + Foxglove on (each with a subscriber) - off: {med:+.2f} points of a core (per round: "
-            f"{', '.join(f'{x:+.2f}' for x in extra)}); target <= +2: {'met' if med <= 2.0 else 'NOT met'}; "
-            f"JSON speeds' latency p99 {dp99:+.3f} ms"
+            f"{what} on (with a subscriber) - off: {med:+.2f} points of a core (per round: "
+            f"{', '.join(f'{x:+.2f}' for x in extra)}); {target}JSON speeds' latency p99 {dp99:+.3f} ms"
         )
     acc = results.get("daemon, accelerometer")
     if acc is not None:

@@ -137,6 +137,8 @@ class CalibrationMsg:
     track_width_m_sigma: float | None = None
     compass_offset_deg: float | None = None
     compass_offset_deg_sigma: float | None = None
+    yaw_rate_offset_rad_s: float | None = None
+    yaw_rate_offset_rad_s_sigma: float | None = None
     applied: str | None = None
     distance_m: float | None = None  # driven under calibration, earlier runs included
     t_host: float | None = None

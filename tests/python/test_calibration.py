@@ -317,3 +317,13 @@ def test_yaw_rate_offset_from_positions() -> None:
     assert abs(calib.yaw_rate_offset_applied(cal)) < 1e-4
     cal.estimates["yaw_rate_offset_rad_s"] = calib.Estimate(3e-4, 2e-5, 10, "gps positions")
     assert calib.yaw_rate_offset_applied(cal) == pytest.approx(3e-4, rel=0.02)
+
+
+def test_the_calibration_message_has_every_estimate() -> None:
+    """The calibration key's dataclass knows every estimate of the file (nothing lands in `extra`)."""
+    import dataclasses
+
+    from inertial_gateway.messages import CalibrationMsg
+
+    names = {f.name for f in dataclasses.fields(CalibrationMsg)}
+    assert {n for e in calib.ESTIMATES for n in (e, f"{e}_sigma")} <= names
