@@ -71,6 +71,10 @@ class GatewayCore:
         self.vehicle, self.calibration_applied = calib.apply(cfg.vehicle, self.calibration_prior, cfg.calibration)
         self.compass_offset_rad = calib.compass_offset_applied(self.calibration_prior, cfg.calibration)
         self.speed_scale = calib.SpeedScale()  # eq. C1 over this run, relative to the radii in use
+        self._radius_scale_start = (self.calibration_prior.estimates["radius_scale"].value
+                                    if "radius_scale" in self.calibration_applied else 1.0)
+        self._radius_scale_in_use = self._radius_scale_start  # times the configured radii (file, then this run)
+        self._radius_applied: calib.Estimate | None = None
         self.compass_cal = calib.CompassOffset()  # eq. C4 over this run
         self._course_from: tuple[float, float, float | None] | None = None  # the fix (and DR yaw) of the next course
         self._dr_yaw: float | None = None  # the latest odometry yaw, unwrapped
@@ -439,16 +443,38 @@ class GatewayCore:
             if t >= rows[0][0]:
                 a = np.asarray(rows, dtype=np.float64)
                 v = float(0.5 * (np.interp(t, a[:, 0], a[:, 1]) + np.interp(t, a[:, 0], a[:, 2])))
-                self.speed_scale.add(v, v_gps, t)
+                if self.speed_scale.add(v, v_gps, t):
+                    self._maybe_apply_radius()
+
+    def _maybe_apply_radius(self) -> None:
+        """Eq. C6 online: once this run's radius scale is known to the configured sigma and differs from 1 by more
+        than 3 sigma, both wheels' radii take it from their next samples on (the distance so far is kept), and the
+        estimation starts again for what is left; the estimate behind it is kept (`calibration_now`)."""
+        e = self.speed_scale.estimate()
+        if e is None or e.sigma > self.cfg.calibration.radius_sigma_max or abs(e.value - 1.0) <= 3.0 * e.sigma:
+            return
+        self._radius_scale_in_use *= e.value
+        self._radius_applied = calib.Estimate(self._radius_scale_in_use, e.sigma * self._radius_scale_in_use, e.n,
+                                              e.source)
+        v = self.vehicle
+        self.odometry.core.set_radii(v.left.effective_radius_m * self._radius_scale_in_use / self._radius_scale_start,
+                                     v.right.effective_radius_m * self._radius_scale_in_use / self._radius_scale_start)
+        self.speed_scale = calib.SpeedScale()
+        if "radius_scale" not in self.calibration_applied:
+            self.calibration_applied.append("radius_scale")
+        log.info("radius scale applied", extra={"radius_scale": self._radius_scale_in_use, "sigma": e.sigma})
 
     def calibration_now(self) -> calib.Calibration:
         """The calibration file's estimates with this run's merged in (eq. C5): what the daemon saves."""
         found: dict[str, calib.Estimate] = {}
-        s = self.speed_scale.estimate()
+        s = self.speed_scale.estimate()  # relative to the radius in use now
+        applied = self._radius_applied  # what this run applied, if it did
         if s is not None:
-            s_in_use = (self.calibration_prior.estimates["radius_scale"].value
-                        if "radius_scale" in self.calibration_applied else 1.0)
-            found["radius_scale"] = calib.Estimate(s.value * s_in_use, s.sigma * s_in_use, s.n, s.source)
+            sigma = s.sigma if applied is None else min(s.sigma, applied.sigma / applied.value)
+            found["radius_scale"] = calib.Estimate(s.value * self._radius_scale_in_use, sigma * self._radius_scale_in_use,
+                                                   s.n + (0 if applied is None else applied.n), s.source)
+        elif applied is not None:
+            found["radius_scale"] = applied
         c = self.compass_cal.estimate()
         if c is not None:
             found["compass_offset_deg"] = c

@@ -472,6 +472,9 @@ class OdometryPipeline:
         differ or a wheel index is not 0 or 1. The GIL is released for batches of 4096 samples or more."""
     def set_origin(self, x_m: float, y_m: float, yaw_enu: float) -> None:
         """Anchor dead reckoning at this pose (before any output: the start; afterwards: replaces the pose)."""
+    def set_radii(self, left_m: float, right_m: float) -> None:
+        """Change both wheels' rolling radii (m) from their next samples on; the distance so far is kept (the
+        self-calibration applied mid-drive). ParameterError unless positive."""
     def seed_inplane_from(self, other: OdometryPipeline) -> None:
         """Start both wheels' in-plane estimators from what ``other``'s have learnt (tilt leak, mount, biases,
         noise): the second pass of an offline drive then has them from its first sample."""

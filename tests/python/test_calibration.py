@@ -234,7 +234,15 @@ def test_the_daemons_core_calibrates_online_and_publishes_it() -> None:
     assert len(cals) >= 10 and cals[0]["radius_scale"] is None  # nothing known at the start
     last = cals[-1]
     assert last["radius_scale"] == pytest.approx(0.97, abs=0.002) and last["radius_scale_sigma"] < 0.002
-    assert last["applied"] == ""  # this run's estimate is kept for the next start, not applied mid-drive
+    # applied mid-drive once known to 0.2 %: later speeds are the Doppler speed's, the distance so far is kept
+    assert last["applied"] == "radius_scale"
+    first_applied = next(i for i, p in enumerate(cals) if p["applied"])
+    assert 0 < first_applied < len(cals) - 1
+    speeds = [(p["t"], p["speed_m_s"]) for k, p in outs if k == "wheels/left/speed" and p["speed_m_s"]]
+    assert np.median([v for _, v in speeds[-100:]]) == pytest.approx(0.97 * v_wheels, rel=0.002)
+    s_left = np.array([p["s_left_m"] for k, p in outs if k == "odometry" and p["s_left_m"] is not None])
+    steps = np.diff(s_left)
+    assert steps.max() < 1.01 * v_wheels * 0.01 and steps[-100:].min() > 0.96 * v_wheels * 0.01  # no jump
     from inertial_gateway.messages import parse_payload
 
     assert parse_payload("calibration", last).radius_scale == last["radius_scale"]

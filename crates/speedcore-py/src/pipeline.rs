@@ -319,6 +319,12 @@ impl PyOdometryPipeline {
         self.inner.set_origin(x_m, y_m, yaw_enu).map_err(to_py)
     }
 
+    /// Changes both wheels' rolling radii (m) from their next samples on: the distance so far is kept (the
+    /// self-calibration applied mid-drive).
+    fn set_radii(&mut self, left_m: f64, right_m: f64) -> PyResult<()> {
+        self.inner.set_radii_m(left_m, right_m).map_err(to_py)
+    }
+
     /// Starts both wheels' in-plane estimators from what ``other``'s have learnt (tilt leak, mount, biases, noise):
     /// the second pass of an offline drive then has them from its first sample.
     fn seed_inplane_from(&mut self, other: PyRef<'_, Self>) {

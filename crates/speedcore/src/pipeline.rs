@@ -437,6 +437,9 @@ pub struct WheelPipeline {
     theta_last_rad: f64,
     beta_last_rad: f64,
     long_gaps_total: u64,
+    // distance = s_base + (theta - theta_base) * radius: a radius changed mid-run (calibration) applies from then on
+    s_base_m: f64,
+    theta_base_rad: f64,
     inplane: Option<InPlaneYaw>,
     inplane_seed: Option<InPlaneCalibration>, // what the in-plane estimator starts from (another run's)
     inplane_last: [f64; 4], // the in-plane integrands at the last sample (eq. I16)
@@ -514,6 +517,8 @@ impl WheelPipeline {
             theta_last_rad: 0.0,
             beta_last_rad: 0.0,
             long_gaps_total: 0,
+            s_base_m: 0.0,
+            theta_base_rad: 0.0,
             inplane: None,
             inplane_seed: None,
             inplane_last: [0.0; 4],
@@ -550,6 +555,16 @@ impl WheelPipeline {
     /// The in-plane yaw estimator (None before the first accelerometer sample, or without in-plane settings).
     pub fn inplane(&self) -> Option<&InPlaneYaw> {
         self.inplane.as_ref()
+    }
+
+    /// Changes the rolling radius from the next sample on (the self-calibration, applied mid-run): the distance so
+    /// far is kept, later rotation counts at the new radius, speeds are the rate times it.
+    pub fn set_radius_m(&mut self, radius_m: f64) -> Result<()> {
+        positive("radius_m", radius_m)?;
+        self.s_base_m += (self.theta_last_rad - self.theta_base_rad) * self.settings.radius_m;
+        self.theta_base_rad = self.theta_last_rad;
+        self.settings.radius_m = radius_m;
+        Ok(())
     }
 
     /// Starts the in-plane estimator from ``cal`` (another run's [`InPlaneYaw::calibration`], e.g. the first pass
@@ -803,7 +818,7 @@ impl WheelPipeline {
         self.emit(out);
         Some(DistanceSample {
             t_s,
-            s_m: theta_rad * self.settings.radius_m,
+            s_m: self.s_base_m + (theta_rad - self.theta_base_rad) * self.settings.radius_m,
             long_gaps: self.long_gaps_total,
             inplane: self.inplane_sum,
         })
@@ -1039,6 +1054,14 @@ impl OdometryPipeline {
             inplane_grid_last: [[0.0; 4]; 2],
             diag: OdometryDiagnostics::default(),
         })
+    }
+
+    /// Changes both wheels' rolling radii from their next samples on ([`WheelPipeline::set_radius_m`]).
+    pub fn set_radii_m(&mut self, left_m: f64, right_m: f64) -> Result<()> {
+        positive("radius_m", left_m)?;
+        positive("radius_m", right_m)?;
+        self.wheels[0].set_radius_m(left_m)?;
+        self.wheels[1].set_radius_m(right_m)
     }
 
     /// Seeds both wheels' in-plane estimators with what ``other``'s have learnt ([`WheelPipeline::seed_inplane`]).
@@ -1526,6 +1549,31 @@ mod tests {
                 1.0
             );
         }
+    }
+
+    #[test]
+    fn a_radius_changed_mid_run_keeps_the_distance_and_scales_what_follows() {
+        let segs = [(3.0, 0.0, 0.02), (8.0, 10.0, 0.02)];
+        let (t, w, g) = two_wheels(&segs);
+        let half = t.iter().position(|&x| x > t[0] + 7.0).unwrap();
+        let mut p = odometry(KF);
+        let mut a = PipelineOutputs::default();
+        p.feed(&t[..half], &w[..half], &g[..3 * half], None, &mut a)
+            .unwrap();
+        let r = p.wheels()[0].settings().radius_m;
+        assert!(p.set_radii_m(-1.0, 0.3).is_err());
+        p.set_radii_m(0.97 * r, 0.97 * r).unwrap();
+        let mut b = PipelineOutputs::default();
+        p.feed(&t[half..], &w[half..], &g[3 * half..], None, &mut b)
+            .unwrap();
+        let (sa, sb) = (&a.odom.s_left_m, &b.odom.s_left_m);
+        let step_a = sa[sa.len() - 1] - sa[sa.len() - 2];
+        let first_step = sb[0] - sa[sa.len() - 1];
+        assert!((first_step - step_a).abs() < 0.05 * step_a); // no jump at the change
+        let step_b = sb[sb.len() - 1] - sb[sb.len() - 2];
+        assert!((step_b / step_a - 0.97).abs() < 0.01, "{step_b} {step_a}");
+        let (va, vb) = (&a.speeds[0].speed_m_s, &b.speeds[0].speed_m_s);
+        assert!((vb[vb.len() - 1] / va[va.len() - 1] - 0.97).abs() < 0.01);
     }
 
     #[test]
