@@ -452,9 +452,13 @@ class CompassOffset:
 
     MAX_PAIRS = 20_000
 
+    REFRESH_PAIRS = 16  # the estimate is recomputed after this many new pairs (the daemon asks every second)
+
     def __init__(self, block_s: float = 60.0) -> None:
         self.block_s = block_s
         self._pairs: deque[tuple[float, float]] = deque(maxlen=self.MAX_PAIRS)  # (t, compass - course) rad
+        self._added = 0
+        self._cached: tuple[int, Estimate | None] = (-1, None)
 
     def add(self, t: float, compass_yaw_enu: float, course_enu: float) -> bool:
         """One (compass, course) pair at time ``t``; True when it is a number."""
@@ -462,6 +466,7 @@ class CompassOffset:
         if not (math.isfinite(d) and math.isfinite(t)):
             return False
         self._pairs.append((t, d))
+        self._added += 1
         return True
 
     @property
@@ -470,7 +475,16 @@ class CompassOffset:
         return len(self._pairs)
 
     def estimate(self) -> Estimate | None:
-        """The offset in degrees with its sigma (None before 5 pairs near the mode)."""
+        """The offset in degrees with its sigma (None before 5 pairs near the mode); recomputed once
+        `REFRESH_PAIRS` pairs have come since the last time (up to about 5 ms with `MAX_PAIRS` kept)."""
+        at, cached = self._cached
+        if at >= 0 and self._added - at < self.REFRESH_PAIRS:
+            return cached
+        est = self._estimate()
+        self._cached = (self._added, est)
+        return est
+
+    def _estimate(self) -> Estimate | None:
         if len(self._pairs) < 5:
             return None
         a = np.asarray(self._pairs, dtype=np.float64)
@@ -484,9 +498,10 @@ class CompassOffset:
             return None
         d, t = d[near], t[near]
         mean = math.atan2(float(np.mean(np.sin(d))), float(np.mean(np.cos(d))))
-        blocks = np.floor((t - t[0]) / self.block_s).astype(int)
-        means = np.asarray([math.atan2(float(np.mean(np.sin(d[blocks == b]))), float(np.mean(np.cos(d[blocks == b]))))
-                            for b in np.unique(blocks)])
+        blocks = np.floor((t - t[0]) / self.block_s).astype(np.int64)
+        blocks -= blocks.min()
+        used = np.bincount(blocks) > 0  # one pass for all blocks (the daemon asks every second)
+        means = np.arctan2(np.bincount(blocks, np.sin(d))[used], np.bincount(blocks, np.cos(d))[used])
         spread = float(np.std(wrap_angle(means - mean))) if len(means) > 1 else math.radians(10.0)
         sigma = max(spread, math.radians(1.0)) / math.sqrt(len(means))
         return Estimate(math.degrees(mean), math.degrees(sigma), int(near.sum()), "gps course")
