@@ -287,10 +287,25 @@ def _non_loopback_address() -> str | None:
     return None if addr.startswith("127.") or addr == "0.0.0.0" else addr
 
 
-def test_default_daemon_is_not_reachable_from_a_non_loopback_address() -> None:
+@pytest.fixture
+def own_address() -> Iterator[str]:
+    """The machine's own non-loopback IPv4 address; on a machine without one, a test address (TEST-NET-1) put on
+    the loopback device for the test (as root, with iproute2), so the check always runs."""
     addr = _non_loopback_address()
-    if addr is None:
-        pytest.skip("this machine has no non-loopback IPv4 address")
+    if addr is not None:
+        yield addr
+        return
+    added = "192.0.2.123"
+    res = subprocess.run(["ip", "addr", "add", f"{added}/32", "dev", "lo"], capture_output=True, text=True, check=False)
+    assert res.returncode == 0, f"no non-loopback IPv4 address and none could be added: {res.stderr}"
+    try:
+        yield added
+    finally:
+        subprocess.run(["ip", "addr", "del", f"{added}/32", "dev", "lo"], capture_output=True, check=False)
+
+
+def test_default_daemon_is_not_reachable_from_a_non_loopback_address(own_address: str) -> None:
+    addr = own_address
     port = free_port()
     out = ZenohOutput(ZenohConfig(listen=(f"tcp/127.0.0.1:{port}",), multicast_scouting=False), "vehicle/car")
     try:
