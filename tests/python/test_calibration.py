@@ -40,6 +40,16 @@ def test_speed_scale_recovers_the_radius_scale_and_gates_outliers() -> None:
     assert not ss.add(0.3, 1.0) and ss.estimate() is not None
 
 
+def _fixes(rng: np.random.Generator, t: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, ...]:
+    """5 Hz fixes of the track (t, x, y): 3 m / 60 s Gauss-Markov wander (the simulator's model) and 1.5 m white."""
+    from inertial_gateway.sim.model import gauss_markov
+
+    gt = t[::20]
+    wander = gauss_markov(rng, gt, 3.0, 60.0, dims=2)
+    return (gt, np.interp(gt, t, x) + wander[:, 0] + rng.normal(0, 1.5, gt.size),
+            np.interp(gt, t, y) + wander[:, 1] + rng.normal(0, 1.5, gt.size))
+
+
 def test_displacement_scale_from_positions_alone() -> None:
     """A 2 km drive (a rounded rectangle, laps), fixes with 1.5 m white noise + 3 m / 60 s wander, dead reckoning
     1 % long: the scale is found to well under 1 %, with an honest sigma."""
@@ -50,13 +60,7 @@ def test_displacement_scale_from_positions_alone() -> None:
     ang = s / 60.0  # a circle of radius 60 m: 5.3 laps
     x, y = 60.0 * np.sin(ang), 60.0 * (1 - np.cos(ang))
     dr_x, dr_y, dr_s = 1.01 * x, 1.01 * y, 1.01 * s
-    gt = t[::20]
-    wander = np.zeros((gt.size, 2))
-    phi = math.exp(-0.2 / 60.0)
-    for k in range(1, gt.size):
-        wander[k] = phi * wander[k - 1] + rng.normal(0, 3.0 * math.sqrt(1 - phi**2), 2)
-    ge = np.interp(gt, t, x) + wander[:, 0] + rng.normal(0, 1.5, gt.size)
-    gn = np.interp(gt, t, y) + wander[:, 1] + rng.normal(0, 1.5, gt.size)
+    gt, ge, gn = _fixes(rng, t, x, y)
     est = calib.displacement_scale(t, dr_x, dr_y, dr_s, gt, ge, gn)
     assert est is not None and est.n >= 4
     assert est.value == pytest.approx(1 / 1.01, abs=max(3 * est.sigma, 1e-3))
@@ -305,13 +309,7 @@ def test_yaw_rate_offset_from_positions() -> None:
     v = 8.0
     x = np.cumsum(v * np.cos(yaw_true)) * 0.01
     y = np.cumsum(v * np.sin(yaw_true)) * 0.01
-    gt = t[::20]
-    wander = np.zeros((gt.size, 2))
-    phi = math.exp(-0.2 / 60.0)
-    for k in range(1, gt.size):
-        wander[k] = phi * wander[k - 1] + rng.normal(0, 3.0 * math.sqrt(1 - phi**2), 2)
-    ge = np.interp(gt, t, x) + wander[:, 0] + rng.normal(0, 1.5, gt.size)
-    gn = np.interp(gt, t, y) + wander[:, 1] + rng.normal(0, 1.5, gt.size)
+    gt, ge, gn = _fixes(rng, t, x, y)
     for r_true in (3e-4, 0.0):
         yaw_dr = yaw_true + r_true * t
         dx = np.cumsum(v * np.cos(yaw_dr)) * 0.01
