@@ -97,6 +97,14 @@ pub fn quantise(value: f64, sensitivity: f64) -> Result<i16> {
     Ok(counts.clamp(f64::from(i16::MIN), f64::from(i16::MAX)) as i16)
 }
 
+/// Writes one 3-axis sample as int16 counts of `lsb` (little endian) at `out[o..o + 6]`; returns the next offset.
+fn put_sample(out: &mut [u8], o: usize, v: &[f64; 3], lsb: f64) -> Result<usize> {
+    for (k, &x) in v.iter().enumerate() {
+        out[o + 2 * k..o + 2 * k + 2].copy_from_slice(&quantise(x, lsb)?.to_le_bytes());
+    }
+    Ok(o + 6)
+}
+
 /// Encodes one wheel node's packets: keeps the node id, the sensor configuration and the sequence counter.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct FrameEncoder {
@@ -195,15 +203,9 @@ impl FrameEncoder {
         let as_ = self.cfg.accel_sensitivity_m_s2();
         let mut o = RADIO_HEADER_LEN;
         for (i, g) in gyro_rad_s.iter().enumerate() {
-            for &v in g {
-                out[o..o + 2].copy_from_slice(&quantise(v, gs)?.to_le_bytes());
-                o += 2;
-            }
+            o = put_sample(out, o, g, gs)?;
             if let Some(a) = accel_m_s2 {
-                for &v in &a[i] {
-                    out[o..o + 2].copy_from_slice(&quantise(v, as_)?.to_le_bytes());
-                    o += 2;
-                }
+                o = put_sample(out, o, &a[i], as_)?;
             }
         }
         Ok(o)
@@ -230,15 +232,9 @@ impl FrameEncoder {
         let as_ = self.cfg.accel_sensitivity_m_s2();
         let mut o = RADIO_HEADER_LEN;
         for (i, g) in gyro_rad_s.iter().enumerate() {
-            for &v in g {
-                out[o..o + 2].copy_from_slice(&quantise(v, gs)?.to_le_bytes());
-                o += 2;
-            }
+            o = put_sample(out, o, g, gs)?;
             if i == 0 {
-                for &v in accel_m_s2 {
-                    out[o..o + 2].copy_from_slice(&quantise(v, as_)?.to_le_bytes());
-                    o += 2;
-                }
+                o = put_sample(out, o, accel_m_s2, as_)?;
             }
         }
         Ok(o)
